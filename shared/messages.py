@@ -1,0 +1,194 @@
+"""Messages on the fleet network and the mocap network.
+
+Every message is a frozen pydantic model with extra="forbid", a schema version
+`v`, and units in its field names. Wire format: UTF-8 JSON. `decode` never raises
+on bad input: it returns a `Rejected` with the reason, which the caller logs and
+counts (see shared.rejects).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal, TypeVar
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
+
+SCHEMA_VERSION = 1
+
+
+def _finite(x: float) -> float:
+    if not math.isfinite(x):
+        raise ValueError("number must be finite (no NaN/Inf)")
+    return x
+
+
+Finite = Annotated[float, AfterValidator(_finite)]
+
+
+class Message(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    v: Literal[1] = SCHEMA_VERSION
+
+
+# ----------------------------------------------------------------- fleet network
+
+
+class Ref(Message):
+    """`ref`: the leader's reference velocities. Never its pose."""
+
+    step: int = Field(ge=0)
+    time_s: Finite
+    v_r_mps: Finite
+    omega_r_radps: Finite
+    dv_r_mps2: Finite = Field(description="v_r', time derivative of v_r")
+
+
+class Estimate(Message):
+    """`est/<robot>`: a follower's observer estimate (ê^x, ê^y, ŝ, ĉ) of the state at the start of `step`."""
+
+    robot: int = Field(ge=1)
+    step: int = Field(ge=0)
+    time_s: Finite
+    ex_hat_m: Finite
+    ey_hat_m: Finite
+    s_hat: Finite
+    c_hat: Finite
+    formation_version: int = Field(ge=0)
+    group: Literal["A", "B"]
+
+
+class Sensed(Message):
+    """A relative position p_j - p_i of a robot i senses (world-aligned axes, m)."""
+
+    id: int = Field(ge=0)
+    dx_m: Finite
+    dy_m: Finite
+    weight: Finite = Field(1.0, description="a_ij for a graph neighbour; 0 for a proximity-only contact")
+    age_s: Finite = Field(0.0, ge=0, description="age of j's mocap data")
+
+
+class Sense(Message):
+    """`sense/<robot>`: what one follower is allowed to sense."""
+
+    robot: int = Field(ge=1)
+    step: int = Field(ge=0)
+    time_s: Finite
+    frame: int = Field(ge=0, description="mocap frame number it came from")
+    s: Finite = Field(description="sin of own heading")
+    c: Finite = Field(description="cos of own heading")
+    age_s: Finite = Field(ge=0, description="age of the robot's own mocap data")
+    neighbours: list[Sensed] = Field(description="in-neighbours in the graph (the leader, id 0, for group A)")
+    nearby: list[Sensed] = Field(default_factory=list, description="every robot within d_s (collision avoidance)")
+
+
+class Command(Message):
+    """`cmd/<robot>`: velocity command a robot is told to apply."""
+
+    robot: int = Field(ge=0)
+    step: int = Field(ge=0)
+    time_s: Finite
+    v_mps: Finite
+    omega_radps: Finite
+    reason: str = Field("", description="why the command is zero, if a watchdog or estop fired")
+
+
+class Formation(Message):
+    """`formation`: the active formation, announced by the leader."""
+
+    name: str
+    version: int = Field(ge=0)
+    activation_step: int = Field(ge=0)
+    activation_time_s: Finite
+    offsets_m: dict[int, tuple[Finite, Finite]] = Field(description="d_i0 for every follower, m")
+
+
+class FormationRequest(Message):
+    """Asked of the leader's formation queryable (`formation/set`)."""
+
+    name: str | None = None
+    offsets_m: dict[int, tuple[Finite, Finite]] | None = None
+    spacing_m: Finite | None = None
+
+
+class FormationReply(Message):
+    accepted: bool
+    reason: str = ""
+    formation: Formation | None = None
+
+
+class Estop(Message):
+    engaged: bool
+    source: str = "cli"
+
+
+class Clock(Message):
+    """Lockstep only: the world announces that step `step` has begun (fleet network)."""
+
+    step: int = Field(ge=0)
+    time_s: Finite
+
+
+# ----------------------------------------------------------------- mocap network
+
+
+class Subject(Message):
+    """One subject of a VICON-style frame (DataStream SDK semantics)."""
+
+    name: str
+    translation_mm: tuple[Finite, Finite, Finite]
+    rotation_quat_xyzw: tuple[Finite, Finite, Finite, Finite]
+    occluded: bool = False
+    quality: Finite = 1.0
+
+
+class MocapFrame(Message):
+    """A VICON-style frame. In lockstep the world sets `step` to the control step it opens."""
+
+    frame_number: int = Field(ge=0)
+    frame_rate_hz: Finite
+    latency_s: Finite = 0.0
+    timestamp_s: Finite = Field(description="capture time (sim time in lockstep)")
+    step: int | None = None
+    subjects: list[Subject]
+
+
+class Truth(Message):
+    """Ground truth from the sim world (mocap network, recording only): poses in m, rad."""
+
+    step: int
+    time_s: Finite
+    poses: dict[int, tuple[Finite, Finite, Finite]]
+
+
+M = TypeVar("M", bound=Message)
+
+
+class Rejected(str):
+    """Reason a payload was rejected (a str subclass so it logs as is)."""
+
+    @property
+    def category(self) -> str:
+        return self.split(":", 1)[0]
+
+
+def decode(model: type[M], payload: bytes | bytearray | memoryview) -> M | Rejected:
+    """Parse and validate one payload; never raises for bad input."""
+    try:
+        return model.model_validate_json(bytes(payload))
+    except ValidationError as err:
+        first = err.errors()[0]
+        kind = first.get("type", "invalid")
+        if kind in ("json_invalid", "json_type"):
+            return Rejected(f"bad_json: {first.get('msg')}")
+        if any(p == "v" for p in first.get("loc", ())):
+            return Rejected(f"wrong_schema: {first.get('msg')}")
+        if kind in ("finite_number",) or "finite" in str(first.get("msg", "")):
+            return Rejected(f"non_finite: {'.'.join(map(str, first.get('loc', ())))}")
+        loc = ".".join(map(str, first.get("loc", ())))
+        return Rejected(f"invalid: {loc}: {first.get('msg')}")
+    except (UnicodeDecodeError, ValueError, TypeError) as err:
+        return Rejected(f"bad_bytes: {err}")
+
+
+def encode(message: Message) -> bytes:
+    return message.model_dump_json().encode()

@@ -1,0 +1,175 @@
+"""The one module that opens Zenoh sessions.
+
+`open_bus(endpoint, ...)` gives a `Bus` (shared.bus) on a Zenoh session. Defaults
+follow ZENOH-NOTES.md: multicast scouting off, explicit TCP endpoints, callbacks
+that only enqueue, the session always closed (a session left open never exits).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from dataclasses import dataclass, field
+
+import zenoh
+
+from shared.bus import Bus, Event, Handle
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """How to join one network. `mode`: client (default, through a router), peer or router."""
+
+    mode: str = "client"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    multicast: bool = False
+    lease_ms: int | None = 1000  # link lease: a silent cut is noticed after about this long
+    tls: dict | None = None  # transport/link/tls settings (paths), see ZENOH-NOTES.md
+    access_control: dict | None = None
+    extra: dict = field(default_factory=dict)  # path -> JSON value, inserted verbatim
+
+    def to_zenoh(self) -> "zenoh.Config":
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", json.dumps(self.mode))
+        cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
+        if self.multicast:
+            cfg.insert_json5("scouting/multicast/interface", json.dumps("lo"))
+        cfg.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        cfg.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        if self.mode == "client" and self.connect:
+            # keep retrying while the router comes up instead of failing at open
+            cfg.insert_json5("connect/timeout_ms", json.dumps(10000))
+        if self.lease_ms:
+            cfg.insert_json5("transport/link/tx/lease", json.dumps(self.lease_ms))
+        if self.tls:
+            for k, v in self.tls.items():
+                cfg.insert_json5(f"transport/link/tls/{k}", json.dumps(v))
+        if self.access_control:
+            cfg.insert_json5("access_control", json.dumps(self.access_control))
+        for path, value in self.extra.items():
+            cfg.insert_json5(path, json.dumps(value))
+        return cfg
+
+
+def client(endpoint: str, **kw) -> SessionConfig:
+    return SessionConfig(mode="client", connect=(endpoint,), **kw)
+
+
+def router(endpoint: str, **kw) -> SessionConfig:
+    return SessionConfig(mode="router", listen=(endpoint,), **kw)
+
+
+class _ZHandle(Handle):
+    def __init__(self, obj):
+        self._obj = obj
+        self._lock = threading.Lock()
+
+    def undeclare(self) -> None:
+        with self._lock:
+            obj, self._obj = self._obj, None
+        if obj is not None:
+            try:
+                obj.undeclare()
+            except Exception as err:  # session already closed, or racing a recv
+                log.debug("undeclare: %s", err)
+
+
+class ZenohBus(Bus):
+    def __init__(self, config: SessionConfig):
+        super().__init__()
+        self.config = config
+        self.session = zenoh.open(config.to_zenoh())
+        self._publishers: dict[str, "zenoh.Publisher"] = {}
+        self._handles: list[_ZHandle] = []
+        self._closed = False
+
+    # ------------------------------------------------------------------ data
+    def put(self, key: str, payload: bytes) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publishers[key] = self.session.declare_publisher(key)
+        pub.put(payload)
+
+    def subscribe(self, key_expr: str) -> Handle:
+        q = self.events
+
+        def on_sample(sample: "zenoh.Sample") -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                q.put(Event("sample", str(sample.key_expr), sample.payload.to_bytes()))
+
+        return self._keep(self.session.declare_subscriber(key_expr, on_sample))
+
+    # ------------------------------------------------------------ liveliness
+    def token(self, key: str) -> Handle:
+        return self._keep(self.session.liveliness().declare_token(key))
+
+    def watch_alive(self, key_expr: str) -> Handle:
+        q = self.events
+
+        def on_change(sample: "zenoh.Sample") -> None:
+            kind = "alive" if sample.kind == zenoh.SampleKind.PUT else "gone"
+            q.put(Event(kind, str(sample.key_expr)))
+
+        return self._keep(self.session.liveliness().declare_subscriber(key_expr, on_change, history=True))
+
+    # -------------------------------------------------------------- queries
+    def serve(self, key_expr: str) -> Handle:
+        q = self.events
+
+        def on_query(query: "zenoh.Query") -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+
+            def reply(key: str, data: bytes, _q=query) -> None:
+                _q.reply(key, data)
+
+            def done(_q=query) -> None:
+                _q.drop()
+
+            q.put(Event("query", str(query.key_expr), payload, reply=reply, done=done))
+
+        return self._keep(self.session.declare_queryable(key_expr, on_query))
+
+    def query(self, key_expr: str, payload: bytes = b"", timeout_s: float = 1.0) -> list[tuple[str, bytes]]:
+        out = []
+        for reply in self.session.get(key_expr, payload=payload, timeout=timeout_s):
+            if reply.ok is not None:
+                out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+            else:
+                log.warning("query %s: error reply %s", key_expr, reply.err.payload.to_string())
+        return out
+
+    # ---------------------------------------------------------------- life
+    def _keep(self, obj) -> Handle:
+        h = _ZHandle(obj)
+        self._handles.append(h)
+        return h
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for h in reversed(self._handles):
+            h.undeclare()
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except Exception:
+                pass
+        self._publishers.clear()
+        self.session.close()
+
+
+def open_bus(config: SessionConfig) -> ZenohBus:
+    return ZenohBus(config)
+
+
+def init_logging() -> None:
+    """Route Zenoh's own log (RUST_LOG) to Python logging, once per process."""
+    try:
+        zenoh.init_log_from_env_or("error")
+    except Exception:
+        pass
