@@ -69,5 +69,189 @@ def simulate(
     raise typer.Exit(code)
 
 
+ModeOpt = typer.Option("realtime", "--mode", help="lockstep | realtime")
+EndpointOpt = typer.Option(None, "--fleet-endpoint", help="fleet network endpoint, e.g. tcp/127.0.0.1:7447")
+
+
+def _mode(mode: str) -> str:
+    if mode not in ("lockstep", "realtime"):
+        raise typer.BadParameter("must be 'lockstep' or 'realtime'", param_hint="--mode")
+    return mode
+
+
+@app.command()
+def agent(
+    fleet: Path = FleetArg,
+    robot: int = typer.Option(..., "--robot", help="follower id"),
+    mode: str = ModeOpt,
+    fleet_endpoint: Optional[str] = EndpointOpt,
+    initial: Optional[Path] = typer.Option(None, "--initial", help="initial-state JSON (this robot's estimates)"),
+    seed: int = typer.Option(0, "--seed"),
+    stats: Optional[Path] = typer.Option(None, "--stats", help="write counters here at exit"),
+    zenoh_mode: str = typer.Option("client", "--zenoh-mode", help="client | peer"),
+) -> None:
+    """One follower's agent process."""
+    from deploy.processes import run_agent_main
+
+    f = _load(fleet)
+    if robot not in f.follower_ids:
+        raise typer.BadParameter(f"robot {robot} is not a follower of fleet {f.name!r} (have {f.follower_ids})",
+                                 param_hint="--robot")
+    raise typer.Exit(run_agent_main(f, robot, mode=_mode(mode), fleet_endpoint=fleet_endpoint, initial=initial,
+                                    seed=seed, stats=stats, zenoh_mode=zenoh_mode))
+
+
+@app.command()
+def leader(
+    fleet: Path = FleetArg,
+    mode: str = ModeOpt,
+    fleet_endpoint: Optional[str] = EndpointOpt,
+    stats: Optional[Path] = typer.Option(None, "--stats"),
+    zenoh_mode: str = typer.Option("client", "--zenoh-mode", help="client | peer"),
+) -> None:
+    """The leader: broadcasts (v_r, ω_r, v_r') and owns the formation. Never its pose."""
+    from deploy.processes import run_leader_main
+
+    f = _load(fleet)
+    raise typer.Exit(run_leader_main(f, mode=_mode(mode), fleet_endpoint=fleet_endpoint, stats=stats,
+                                     zenoh_mode=zenoh_mode))
+
+
+@app.command()
+def bridge(
+    fleet: Path = FleetArg,
+    mocap_endpoint: Optional[str] = typer.Option(None, "--mocap-endpoint"),
+    fleet_endpoint: Optional[str] = EndpointOpt,
+    replay: Optional[Path] = typer.Option(None, "--replay", help="replay frames from an MCAP recording"),
+    replay_speed: float = typer.Option(1.0, "--replay-speed", help="1 = recorded pace, 0 = as fast as possible"),
+    lockstep: bool = typer.Option(False, "--lockstep", help="process every frame in order (lockstep runs)"),
+    mocap_system: Optional[str] = typer.Option(None, "--mocap-system",
+                                               help="live system via motioncapture: vicon, optitrack, qualisys, vrpn"),
+    mocap_host: str = typer.Option("localhost", "--mocap-host"),
+) -> None:
+    """The mocap bridge: world-frame poses in, per-robot relative sensing out."""
+    from mocap_bridge.process import main
+
+    _load(fleet)
+    raise typer.Exit(main(fleet, mocap_endpoint, fleet_endpoint, replay, lockstep=lockstep, replay_speed=replay_speed,
+                          mocap_system=mocap_system, mocap_host=mocap_host))
+
+
+def _parse_faults(occlude: list[str], swap: list[str]):
+    from sim.world import Occlusion, Swap
+
+    occ, sw = [], []
+    try:
+        for o in occlude:
+            r, start, dur = o.split(":")
+            occ.append(Occlusion(int(r), float(start), float(dur)))
+    except ValueError:
+        raise typer.BadParameter(f"{o!r}: expected ROBOT:START_S:DURATION_S", param_hint="--occlude")
+    try:
+        for s_ in swap:
+            a, b, start, frames = s_.split(":")
+            sw.append(Swap(int(a), int(b), float(start), int(frames)))
+    except ValueError:
+        raise typer.BadParameter(f"{s_!r}: expected A:B:START_S:FRAMES", param_hint="--swap")
+    return occ, sw
+
+
+@app.command()
+def world(
+    fleet: Path = FleetArg,
+    mode: str = ModeOpt,
+    initial: Optional[Path] = typer.Option(None, "--initial", help="initial-state JSON (default: drawn from --seed)"),
+    duration: float = typer.Option(300.0, "--duration"),
+    seed: int = typer.Option(0, "--seed"),
+    frame_rate: Optional[float] = typer.Option(None, "--frame-rate", help="realtime frame rate, Hz (default 100)"),
+    noise_mm: float = typer.Option(0.0, "--noise-mm", help="position noise std, mm"),
+    dropout: float = typer.Option(0.0, "--dropout", help="probability a subject is missing from a frame"),
+    occlude: list[str] = typer.Option([], "--occlude", help="ROBOT:START_S:DURATION_S (repeatable)"),
+    swap: list[str] = typer.Option([], "--swap", help="A:B:START_S:FRAMES identity swap (repeatable)"),
+    cmd_timeout: float = typer.Option(0.5, "--cmd-timeout", help="realtime: a robot stops when its command is older"),
+    fleet_endpoint: Optional[str] = EndpointOpt,
+    mocap_endpoint: Optional[str] = typer.Option(None, "--mocap-endpoint"),
+    truth: Optional[Path] = typer.Option(None, "--truth", help="write ground truth (npz) here at the end"),
+    stats: Optional[Path] = typer.Option(None, "--stats"),
+    publish_truth: bool = typer.Option(False, "--publish-truth", help="ground truth on the mocap network (recording)"),
+    wait_for: Optional[str] = typer.Option(None, "--wait-for", help="comma-separated robots to wait for (default all)"),
+    ready_timeout: float = typer.Option(120.0, "--ready-timeout"),
+) -> None:
+    """The stand-in world: integrates every robot and emits VICON-style frames."""
+    from deploy.processes import run_world_main
+    from sim.world import WorldOptions
+
+    f = _load(fleet)
+    occ, sw = _parse_faults(occlude, swap)
+    if initial is None:
+        from sim.initial import draw_initial_state
+
+        initial = Path(f"/tmp/fleet-{f.name}-initial-{seed}.json")
+        initial.write_text(draw_initial_state(f, seed).to_json())
+    opts = WorldOptions(mode=_mode(mode), duration_s=duration, frame_rate_hz=frame_rate, noise_mm=noise_mm,
+                        dropout=dropout, occlusions=occ, swaps=sw, cmd_timeout_s=cmd_timeout, seed=seed,
+                        publish_truth=publish_truth, ready_timeout_s=ready_timeout,
+                        wait_for=[int(x) for x in wait_for.split(",") if x] if wait_for is not None else None)
+    raise typer.Exit(run_world_main(f, opts=opts, initial=initial, fleet_endpoint=fleet_endpoint,
+                                    mocap_endpoint=mocap_endpoint, truth_out=truth, stats=stats))
+
+
+@app.command()
+def run(
+    fleet: Path = FleetArg,
+    mode: str = typer.Option("lockstep", "--mode", help="lockstep | realtime"),
+    duration: float = typer.Option(300.0, "--duration", help="simulated seconds"),
+    seed: int = typer.Option(0, "--seed"),
+    initial: Optional[Path] = typer.Option(None, "--initial", help="initial-state JSON"),
+    summary: Optional[Path] = typer.Option(None, "--summary", help="write the summary JSON here"),
+    record: Optional[Path] = typer.Option(None, "--record", help="record the run to MCAP"),
+    plots: Optional[Path] = typer.Option(None, "--plots", help="write PNG plots into this folder"),
+    fleet_endpoint: Optional[str] = typer.Option(None, "--fleet-endpoint",
+                                                 help="where the fleet network listens (tools join here)"),
+    workdir: Optional[Path] = typer.Option(None, "--workdir", help="logs, pid and stats files (default: a temp dir)"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+) -> None:
+    """Run the whole fleet as separate processes on loopback (world, bridge, leader, agents)."""
+    from deploy.harness import RunOptions, run_fleet
+    from shared.summary import print_summary
+
+    f = _load(fleet)
+    opts = RunOptions(mode=_mode(mode), duration_s=duration, seed=seed, initial_path=initial, summary_path=summary,
+                      record_path=record, plots_dir=plots, fleet_endpoint=fleet_endpoint, workdir=workdir,
+                      progress=not quiet)
+    del f
+    try:
+        result, _h = run_fleet(fleet, opts)
+    except RuntimeError as err:
+        typer.echo(f"fleet run failed: {err}", err=True)
+        raise typer.Exit(1)
+    print_summary(result)
+    bad = {k: v for k, v in result.get("exit_codes", {}).items() if v != 0}
+    if bad:
+        typer.echo(f"processes exited with errors: {bad}", err=True)
+        raise typer.Exit(1)
+    raise typer.Exit(130 if result.get("interrupted") else 0)
+
+
+@app.command()
+def report(
+    recording: Path = typer.Argument(..., help="an MCAP recording of `fleet run --record`"),
+    plots: Optional[Path] = typer.Option(None, "--plots"),
+    summary: Optional[Path] = typer.Option(None, "--summary"),
+) -> None:
+    """Regenerate the summary and the plots from a recording (CRCs validated)."""
+    from shared.report import report as make_report
+    from shared.summary import print_summary
+
+    try:
+        result = make_report(recording, plots_dir=plots)
+    except (OSError, ValueError) as err:
+        typer.echo(f"{recording}: {err}", err=True)
+        raise typer.Exit(1)
+    if summary:
+        summary.write_text(json.dumps(result, indent=2))
+    print_summary(result)
+
+
 if __name__ == "__main__":
     app()

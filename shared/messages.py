@@ -90,6 +90,7 @@ class Command(Message):
     v_mps: Finite
     omega_radps: Finite
     reason: str = Field("", description="why the command is zero, if a watchdog or estop fired")
+    sense_time_s: Finite | None = Field(None, description="time_s of the sensing (mocap frame) it acted on")
 
 
 class Formation(Message):

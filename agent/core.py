@@ -1,0 +1,203 @@
+"""One follower's state and its step: inputs in, command and estimate out.
+
+No I/O and no clock: the process (agent.process) feeds it messages and the time,
+and publishes what it returns. The laws themselves are in agent.laws.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent import laws
+from shared.fleetfile import LEADER_ID, FleetFile
+from shared.messages import Command, Estimate, Formation, Ref, Sense
+
+
+@dataclass
+class Observer:
+    """Group A: ς. Group B: (ê^x, ê^y, ŝ, ĉ)."""
+
+    varsigma: float | None = None
+    ex_hat: float = 0.0
+    ey_hat: float = 0.0
+    s_hat: float = 0.0
+    c_hat: float = 1.0
+
+
+@dataclass
+class StepResult:
+    command: Command
+    estimate_next: Estimate | None  # group B: est[k+1]; group A publishes at sense time
+    group: str | None
+    used_neighbours: tuple[int, ...] = ()
+
+
+@dataclass
+class AgentCore:
+    fleet: FleetFile
+    robot_id: int
+    initial: dict | None = None  # this robot's entry of the initial-state file
+    seed: int = 0
+    group: str | None = None
+    obs: Observer = field(default_factory=Observer)
+    formation: Formation | None = None
+    pending: list[Formation] = field(default_factory=list)
+    estop: bool = False
+
+    def __post_init__(self) -> None:
+        self.v_max, self.w_max = self.fleet.robot(self.robot_id).limits
+        self.g = self.fleet.gains
+        self.rng = np.random.default_rng([self.seed, self.robot_id])
+
+    # ------------------------------------------------------------ formation
+    def offsets(self) -> dict[int, tuple[float, float]]:
+        return dict(self.formation.offsets_m) if self.formation else {}
+
+    def offer_formation(self, f: Formation) -> None:
+        """A formation announced by the leader: becomes active at its activation step."""
+        if self.formation is None:
+            self.formation = f
+            return
+        if f.version <= self.formation.version or any(p.version == f.version for p in self.pending):
+            return
+        self.pending.append(f)
+        self.pending.sort(key=lambda p: p.activation_step)
+
+    def maybe_switch(self, step: int, s: float, c: float) -> bool:
+        """Switch to a pending formation whose activation step has come; shift the estimate."""
+        switched = False
+        while self.pending and self.pending[0].activation_step <= step:
+            new = self.pending.pop(0)
+            old = self.formation
+            d_old = old.offsets_m[self.robot_id]
+            d_new = new.offsets_m[self.robot_id]
+            if self.group == "B":
+                self.obs.ex_hat, self.obs.ey_hat = laws.shift_estimate(self.obs.ex_hat, self.obs.ey_hat, d_old, d_new)
+            elif self.group == "A" and self.obs.varsigma is not None:
+                # keep ŝ_e = ς + a v_r y_e continuous across the jump of y_e
+                dy_e = laws.tracking_errors(d_new[0] - d_old[0], d_new[1] - d_old[1], s, c)[1]
+                self.obs.varsigma -= self._last_a_vr * dy_e
+            self.formation = new
+            switched = True
+        return switched
+
+    # -------------------------------------------------------------- group A
+    def group_a_estimate(self, sense: Sense) -> Estimate | None:
+        """Group A's published estimate for the step of this sensing (needs the formation)."""
+        leader = _find(sense.neighbours, LEADER_ID)
+        if leader is None or self.formation is None:
+            return None
+        dx, dy = self.formation.offsets_m[self.robot_id]
+        ex, ey = laws.group_a_error(leader.dx_m, leader.dy_m, dx, dy)
+        return Estimate(robot=self.robot_id, step=sense.step, time_s=sense.time_s, ex_hat_m=ex, ey_hat_m=ey,
+                        s_hat=sense.s, c_hat=sense.c, formation_version=self.formation.version, group="A")
+
+    def estimate_now(self, step: int, time_s: float) -> Estimate | None:
+        """Group B's current estimate (the state at the start of `step`)."""
+        if self.group != "B" or self.formation is None:
+            return None
+        o = self.obs
+        return Estimate(robot=self.robot_id, step=step, time_s=time_s, ex_hat_m=o.ex_hat, ey_hat_m=o.ey_hat,
+                        s_hat=o.s_hat, c_hat=o.c_hat, formation_version=self.formation.version, group="B")
+
+    # ----------------------------------------------------------------- init
+    def ensure_group(self, sense: Sense, ref: Ref | None) -> None:
+        """The group follows from whether the robot senses the leader; initialise its observer."""
+        group = "A" if _find(sense.neighbours, LEADER_ID) is not None else "B"
+        if group == self.group:
+            return
+        self.group = group
+        init = self.initial or {}
+        if group == "A":
+            if "varsigma" in init:
+                self.obs.varsigma = float(init["varsigma"])
+            else:
+                self.obs.varsigma = None  # drawn at the first step, when y_e and v_r are known
+        else:
+            if all(k in init for k in ("ex_hat", "ey_hat", "s_hat", "c_hat")):
+                self.obs.ex_hat, self.obs.ey_hat = float(init["ex_hat"]), float(init["ey_hat"])
+                self.obs.s_hat, self.obs.c_hat = float(init["s_hat"]), float(init["c_hat"])
+            else:
+                ex, ey, sh, ch = laws.initial_group_b_estimate(self.rng, sense.s, sense.c)
+                self.obs.ex_hat, self.obs.ey_hat, self.obs.s_hat, self.obs.c_hat = float(ex), float(ey), float(sh), float(ch)
+
+    # ----------------------------------------------------------------- step
+    _last_a_vr: float = 0.0
+
+    def step(self, step: int, time_s: float, sense: Sense, ref: Ref, neighbour_est: dict[int, Estimate],
+             dt: float) -> StepResult:
+        """One control tick: the law, avoidance, saturation, then one Euler step of the observer.
+
+        `neighbour_est` holds the estimates (start of this tick) of the neighbours to use;
+        the caller has already dropped lost or stale ones."""
+        self.ensure_group(sense, ref)
+        g = self.g
+        s, c = sense.s, sense.c
+        v_r, w_r, dv_r = ref.v_r_mps, ref.omega_r_radps, ref.dv_r_mps2
+        self._last_a_vr = g.a * v_r
+        self.maybe_switch(ref.step, s, c)
+        d = self.formation.offsets_m
+        d_i = d[self.robot_id]
+        used: tuple[int, ...] = ()
+        if self.group == "A":
+            leader = _find(sense.neighbours, LEADER_ID)
+            ex, ey = laws.group_a_error(leader.dx_m, leader.dy_m, d_i[0], d_i[1])
+            if self.obs.varsigma is None:
+                y_e0 = laws.tracking_errors(ex, ey, s, c)[1]
+                self.obs.varsigma = float(laws.initial_varsigma(self.rng, y_e0, v_r, g.a))
+            out = laws.group_a_command(ex, ey, s, c, self.obs.varsigma, v_r, w_r, g.k1, g.k2, g.gamma, g.a)
+            v, w = out.v, out.omega
+        else:
+            o = self.obs
+            v, w = laws.group_b_command(o.ex_hat, o.ey_hat, o.s_hat, o.c_hat, s, c, v_r, w_r, g.k1, g.k2, g.k3)
+        if self.fleet.avoidance.enabled and sense.nearby:
+            px, py = laws.avoidance_push([n.dx_m for n in sense.nearby], [n.dy_m for n in sense.nearby],
+                                         self.fleet.avoidance.d_s)
+            v, w = laws.apply_avoidance(v, w, s, c, px, py)
+        v, w = laws.saturate(float(v), float(w), self.v_max, self.w_max)
+        reason = ""
+        if self.estop:
+            v, w, reason = 0.0, 0.0, "estop"
+        # observer update, fed the applied command
+        if self.group == "A":
+            rate = laws.group_a_varsigma_rate(self.obs.varsigma, out.x_e, out.y_e, w, v_r, dv_r, g.a)
+            self.obs.varsigma = self.obs.varsigma + dt * rate
+            est_next = None
+        else:
+            o = self.obs
+            sx = sy = ss = sc = 0.0
+            usedl = []
+            for nb in sense.neighbours:
+                e = neighbour_est.get(nb.id)
+                if e is None or nb.id not in d:
+                    continue
+                d_j = d[nb.id]
+                tx, ty, ts, tc = laws.consensus_terms(nb.weight, o.ex_hat, o.ey_hat, o.s_hat, o.c_hat, e.ex_hat_m,
+                                                      e.ey_hat_m, e.s_hat, e.c_hat, nb.dx_m, nb.dy_m,
+                                                      d_i[0] - d_j[0], d_i[1] - d_j[1])
+                sx += tx; sy += ty; ss += ts; sc += tc
+                usedl.append(nb.id)
+            used = tuple(usedl)
+            dex, dey, ds, dc = laws.group_b_observer_rates(o.ex_hat, o.ey_hat, o.s_hat, o.c_hat, s, c, v, v_r, w_r,
+                                                           sx, sy, ss, sc)
+            new = (o.ex_hat + dt * dex, o.ey_hat + dt * dey, o.s_hat + dt * ds, o.c_hat + dt * dc)
+            if all(math.isfinite(x) for x in new):
+                o.ex_hat, o.ey_hat, o.s_hat, o.c_hat = new
+            est_next = self.estimate_now(step + 1, time_s + dt)
+        cmd = Command(robot=self.robot_id, step=step, time_s=time_s, v_mps=v, omega_radps=w, reason=reason,
+                      sense_time_s=sense.time_s)
+        return StepResult(cmd, est_next, self.group, used)
+
+    def zero(self, step: int, time_s: float, reason: str, sense_time_s: float | None = None) -> Command:
+        return Command(robot=self.robot_id, step=step, time_s=time_s, v_mps=0.0, omega_radps=0.0, reason=reason,
+                       sense_time_s=sense_time_s)
+
+
+def _find(items, robot_id):
+    for it in items:
+        if it.id == robot_id:
+            return it
+    return None

@@ -1,0 +1,291 @@
+"""`fleet run`: the whole fleet as separate OS processes on loopback.
+
+The harness hosts two Zenoh routers (the mocap network and the fleet network, on
+separate endpoints), starts world, bridge, leader and one agent per follower as
+child processes (clients of those routers), waits for them by liveliness, shows
+progress, stops every child by its PID at the end or on Ctrl-C, and writes the same
+summary JSON as `fleet simulate`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from shared.fleetfile import FleetFile, load_fleet
+from shared.keys import Keys
+from shared.messages import Formation, decode
+
+log = logging.getLogger("harness")
+
+
+def free_tcp_endpoint() -> str:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+@dataclass
+class RunOptions:
+    mode: str = "lockstep"
+    duration_s: float = 300.0
+    seed: int = 0
+    initial_path: Path | None = None
+    summary_path: Path | None = None
+    record_path: Path | None = None
+    plots_dir: Path | None = None
+    fleet_endpoint: str | None = None
+    mocap_endpoint: str | None = None
+    progress: bool = True
+    workdir: Path | None = None
+    world_args: list[str] = field(default_factory=list)  # extra `fleet world` flags (faults)
+    late_agents: dict[int, float] = field(default_factory=dict)  # robot -> start delay after the others, s
+    ready_timeout_s: float = 120.0
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log_path: Path
+    stats_path: Path | None
+    proc: subprocess.Popen | None = None
+    returncode: int | None = None
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "deploy.cli", *args]
+
+
+class Harness:
+    def __init__(self, fleet_path: Path, opts: RunOptions):
+        self.fleet_path = Path(fleet_path)
+        self.fleet: FleetFile = load_fleet(fleet_path)
+        self.opts = opts
+        self.keys = Keys(self.fleet.name)
+        self.work = Path(opts.workdir or tempfile.mkdtemp(prefix=f"fleet-{self.fleet.name}-"))
+        self.work.mkdir(parents=True, exist_ok=True)
+        self.fleet_ep = opts.fleet_endpoint or free_tcp_endpoint()
+        self.mocap_ep = opts.mocap_endpoint or free_tcp_endpoint()
+        self.children: list[Child] = []
+        self.formations: dict[int, Formation] = {}
+        self.recorder = None
+
+    # -------------------------------------------------------------- set-up
+    def _initial_state(self) -> Path:
+        from sim.initial import draw_initial_state, load_initial_overrides
+
+        overrides = load_initial_overrides(self.opts.initial_path) if self.opts.initial_path else None
+        state = draw_initial_state(self.fleet, self.opts.seed, overrides)
+        path = self.work / "initial.json"
+        path.write_text(state.to_json())
+        return path
+
+    def _children(self, initial: Path) -> list[Child]:
+        f, o, w = str(self.fleet_path), self.opts, self.work
+        common = ["--fleet-endpoint", self.fleet_ep]
+        mode = ["--mode", o.mode]
+        kids = [
+            Child("world", _cli("world", f, *mode, *common, "--mocap-endpoint", self.mocap_ep, "--initial", str(initial),
+                                "--duration", repr(o.duration_s), "--seed", str(o.seed), "--truth", str(w / "truth.npz"),
+                                "--stats", str(w / "world.json"), "--ready-timeout", repr(o.ready_timeout_s),
+                                *(["--publish-truth"] if o.record_path else []),
+                                *(["--wait-for", ",".join(str(i) for i in self.fleet.follower_ids
+                                                          if i not in o.late_agents)] if o.late_agents else []),
+                                *o.world_args),
+                  w / "world.log", w / "world.json"),
+            Child("bridge", _cli("bridge", f, *common, "--mocap-endpoint", self.mocap_ep,
+                                 *(["--lockstep"] if o.mode == "lockstep" else [])), w / "bridge.log", None),
+            Child("leader", _cli("leader", f, *mode, *common, "--stats", str(w / "leader.json")),
+                  w / "leader.log", w / "leader.json"),
+        ]
+        for rid in self.fleet.follower_ids:
+            kids.append(Child(f"agent{rid}", _cli("agent", f, "--robot", str(rid), *mode, *common, "--initial",
+                                                  str(initial), "--seed", str(o.seed), "--stats",
+                                                  str(w / f"agent{rid}.json")),
+                              w / f"agent{rid}.log", w / f"agent{rid}.json"))
+        return kids
+
+    def _start(self, child: Child) -> None:
+        logf = open(child.log_path, "ab")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        child.proc = subprocess.Popen(child.argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                      env=env, start_new_session=True, cwd=str(Path(__file__).resolve().parents[1]))
+        logf.close()
+
+    # ----------------------------------------------------------------- run
+    def run(self) -> dict:
+        from shared.zenoh_bus import open_bus, router
+
+        t_wall = time.monotonic()
+        initial = self._initial_state()
+        fleet_router = open_bus(router(self.fleet_ep))
+        mocap_router = open_bus(router(self.mocap_ep))
+        interrupted = False
+        try:
+            fleet_router.subscribe(f"{self.keys.status}/world")
+            fleet_router.subscribe(self.keys.formation)
+            fleet_router.watch_alive(f"{self.keys.prefix}/alive/**")
+            if self.opts.record_path:
+                self._start_recording(fleet_router, mocap_router)
+            self.children = self._children(initial)
+            late = {f"agent{r}": d for r, d in self.opts.late_agents.items()}
+            for c in self.children:
+                if c.name not in late:
+                    self._start(c)
+            self._wait(fleet_router, mocap_router, late)
+        except KeyboardInterrupt:
+            interrupted = True
+            log.warning("interrupted: stopping the fleet")
+        finally:
+            self._stop_all()
+            if self.recorder is not None:
+                self.recorder.close()
+            fleet_router.close()
+            mocap_router.close()
+        return self._summarize(time.monotonic() - t_wall, interrupted)
+
+    def _start_recording(self, fleet_router, mocap_router) -> None:
+        from shared.recording import Recorder
+
+        self.recorder = Recorder(self.opts.record_path, self.fleet, mode=self.opts.mode, seed=self.opts.seed,
+                                 dt_s=self.fleet.dt_s)
+        fleet_router.subscribe(f"{self.keys.prefix}/**")
+        mocap_router.subscribe(f"{self.keys.mocap_prefix}/**")
+
+    def _wait(self, fleet_router, mocap_router, late: dict[str, float]) -> None:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        world = self.children[0]
+        total = self.opts.duration_s
+        started_at = None
+        alive: set[str] = set()
+        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
+                      TimeElapsedColumn(), disable=not self.opts.progress, transient=False) as bar:
+            task = bar.add_task(f"{self.fleet.name} ({self.opts.mode})", total=total, info="starting")
+            while True:
+                for bus in (fleet_router, mocap_router):
+                    for ev in bus.drain(10_000):
+                        self._on_event(ev, bar, task, alive)
+                if started_at is None and len(alive) > 0:
+                    started_at = time.monotonic()
+                for c in self.children:
+                    if c.proc is None and c.name in late and started_at is not None \
+                            and time.monotonic() - started_at >= late[c.name]:
+                        log.info("starting late joiner %s", c.name)
+                        self._start(c)
+                if world.proc.poll() is not None:
+                    break
+                crashed = [c for c in self.children[1:] if c.proc is not None and c.proc.poll() is not None]
+                if crashed:
+                    raise RuntimeError(f"{crashed[0].name} exited with code {crashed[0].proc.returncode}; "
+                                       f"see {crashed[0].log_path}")
+                ev = fleet_router.next_event(0.2)
+                if ev is not None:
+                    self._on_event(ev, bar, task, alive)
+            if self.recorder is not None:  # the last messages in flight
+                for bus in (fleet_router, mocap_router):
+                    for ev in bus.drain(100_000):
+                        self._on_event(ev, bar, task, alive)
+
+    def _on_event(self, ev, bar, task, alive: set[str]) -> None:
+        if ev.kind in ("alive", "gone"):
+            (alive.add if ev.kind == "alive" else alive.discard)(ev.key)
+            bar.update(task, info=f"{len(alive)} up")
+            return
+        if ev.kind != "sample":
+            return
+        if self.recorder is not None:
+            self.recorder.write(ev.key, ev.payload, time.time_ns())
+        if ev.key == f"{self.keys.status}/world":
+            try:
+                st = json.loads(ev.payload)
+                bar.update(task, completed=min(st["time_s"], self.opts.duration_s), info=f"t = {st['time_s']:.1f} s")
+            except (ValueError, KeyError):
+                pass
+        elif ev.key == self.keys.formation:
+            f = decode(Formation, ev.payload)
+            if isinstance(f, Formation):
+                self.formations.setdefault(f.version, f)
+
+    def _stop_all(self) -> None:
+        """SIGTERM every child we started (by PID), wait, SIGKILL what is left."""
+        for c in reversed(self.children):
+            if c.proc is not None and c.proc.poll() is None:
+                try:
+                    c.proc.send_signal(signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + 10.0
+        for c in self.children:
+            if c.proc is None:
+                continue
+            try:
+                c.returncode = c.proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.error("%s (pid %d) did not stop: killing it", c.name, c.proc.pid)
+                c.proc.kill()
+                c.returncode = c.proc.wait(5)
+
+    # ------------------------------------------------------------- summary
+    def _summarize(self, wall_s: float, interrupted: bool) -> dict:
+        from shared.summary import summarize
+
+        truth_path = self.work / "truth.npz"
+        if not truth_path.exists():
+            raise RuntimeError(f"the world wrote no ground truth; see {self.work / 'world.log'}")
+        truth = np.load(truth_path)
+        times, poses = truth["times"], truth["poses"]
+        stats = {c.name: json.loads(c.stats_path.read_text()) for c in self.children
+                 if c.stats_path is not None and c.stats_path.exists()}
+        rejected: dict[str, int] = {}
+        for st in stats.values():
+            for reason, n in st.get("rejected_messages", {}).items():
+                rejected[reason] = rejected.get(reason, 0) + n
+        bridge_status = self.work / "bridge.log"
+        extra = {
+            "rejected_messages": rejected,
+            "exit_codes": {c.name: c.returncode for c in self.children},
+            "interrupted": interrupted,
+            "workdir": str(self.work),
+            "fleet_endpoint": self.fleet_ep,
+        }
+        world = stats.get("world", {})
+        if self.opts.mode == "realtime":
+            extra["latency_ms"] = world.get("latency_ms")
+            extra["deadline_misses"] = {str(c.name.removeprefix("agent")): stats[c.name].get("deadline_misses", 0)
+                                        for c in self.children if c.name.startswith("agent") and c.name in stats}
+            extra["ticks"] = {c.name.removeprefix("agent"): stats[c.name].get("ticks", 0)
+                              for c in self.children if c.name.startswith("agent") and c.name in stats}
+        spans = [(f.activation_time_s, f.name, f.version, dict(f.offsets_m))
+                 for _, f in sorted(self.formations.items())] or None
+        del bridge_status
+        return summarize(self.fleet, times, poses, mode=self.opts.mode, seed=self.opts.seed,
+                         duration_s=float(times[-1]) if len(times) else 0.0,
+                         dt_s=self.fleet.dt_s if self.opts.mode == "lockstep" else 1.0 / (self.fleet.mocap.frame_rate_hz),
+                         wall_time_s=wall_s, formation_spans=spans,
+                         min_distance_m=float(truth["min_distance"]), extra=extra)
+
+
+def run_fleet(fleet_path: Path, opts: RunOptions) -> tuple[dict, Harness]:
+    h = Harness(fleet_path, opts)
+    summary = h.run()
+    if opts.summary_path:
+        Path(opts.summary_path).write_text(json.dumps(summary, indent=2))
+    if opts.plots_dir:
+        from sim.plots import write_plots
+
+        truth = np.load(h.work / "truth.npz")
+        write_plots(h.fleet, truth["times"], truth["poses"], out_dir=opts.plots_dir)
+    return summary, h

@@ -1,0 +1,146 @@
+"""The leader process: broadcasts the reference (v_r, ω_r, v_r') and owns the formation.
+
+It never publishes its pose; it does not even know it. It drives its own robot with
+cmd/0 = (v_r, ω_r). Formation requests arrive on a queryable; an accepted one is
+announced with a new version and a future activation step so that every agent
+switches at the same step.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+from leader.formation import resolve_request
+from shared.bus import Bus, Event
+from shared.fleetfile import LEADER_ID, FleetFile
+from shared.keys import Keys
+from shared.messages import Clock, Command, Estop, Formation, FormationReply, FormationRequest, Ref, encode
+from shared.rejects import RejectCounter, decode_or_count
+from sim.trajectory import reference
+
+log = logging.getLogger("leader")
+
+ACTIVATION_LEAD_S = 1.0  # an accepted formation activates this far in the future
+ANNOUNCE_PERIOD_S = 1.0
+
+
+class Leader:
+    def __init__(self, fleet: FleetFile, bus: Bus, *, mode: str = "realtime", activation_lead_s: float = ACTIVATION_LEAD_S):
+        self.fleet, self.bus, self.mode = fleet, bus, mode
+        self.keys = Keys(fleet.name)
+        self.rejects = RejectCounter("leader")
+        self.lead_steps = max(1, round(activation_lead_s * fleet.rate_hz))
+        self.formation = Formation(name=fleet.formations.active, version=0, activation_step=0, activation_time_s=0.0,
+                                   offsets_m=fleet.active_offsets())
+        self.pending: Formation | None = None
+        self.estop = False
+        self.k = 0
+        self.ticks = 0
+        self._last_announce = -1e9
+        self.t0_wall = time.monotonic()
+
+    def declare(self) -> None:
+        k, b = self.keys, self.bus
+        b.serve(k.formation_current)
+        b.serve(k.formation_set)
+        b.subscribe(k.estop)
+        if self.mode == "lockstep":
+            b.subscribe(k.clock)
+        b.token(k.alive("leader", LEADER_ID))
+
+    # ------------------------------------------------------------ formation
+    def request(self, req: FormationRequest) -> FormationReply:
+        if self.pending is not None:
+            return FormationReply(accepted=False, reason=f"formation version {self.pending.version} is still pending")
+        try:
+            name, offsets = resolve_request(self.fleet, req.name, req.offsets_m, req.spacing_m)
+        except ValueError as err:
+            return FormationReply(accepted=False, reason=str(err))
+        step = self.k + self.lead_steps
+        f = Formation(name=name, version=self.formation.version + 1, activation_step=step,
+                      activation_time_s=step * self.fleet.dt_s, offsets_m=offsets)
+        self.pending = f
+        self._announce(f)
+        log.info("formation %r accepted: version %d activates at step %d", name, f.version, step)
+        return FormationReply(accepted=True, formation=f)
+
+    def _announce(self, f: Formation) -> None:
+        self.bus.put(self.keys.formation, encode(f))
+
+    def _activate_due(self) -> None:
+        if self.pending is not None and self.k >= self.pending.activation_step:
+            self.formation, self.pending = self.pending, None
+
+    # --------------------------------------------------------------- events
+    def _handle(self, ev: Event) -> None:
+        k = self.keys
+        if ev.kind == "query":
+            try:
+                if ev.key == k.formation_current or ev.key.endswith("/formation/current"):
+                    for f in (self.formation, self.pending):
+                        if f is not None:
+                            ev.reply(k.formation_current, encode(f))
+                elif ev.key == k.formation_set or ev.key.endswith("/formation/set"):
+                    req = decode_or_count(FormationRequest, ev.payload, self.rejects, ev.key)
+                    reply = (FormationReply(accepted=False, reason="malformed request") if req is None
+                             else self.request(req))
+                    ev.reply(k.formation_set, encode(reply))
+            finally:
+                ev.done()
+        elif ev.kind == "sample" and ev.key == k.estop:
+            m = decode_or_count(Estop, ev.payload, self.rejects, ev.key)
+            if m is not None and m.engaged != self.estop:
+                self.estop = m.engaged
+                log.warning("estop %s", "ENGAGED" if m.engaged else "released")
+        elif ev.kind == "sample" and ev.key == k.clock:
+            m = decode_or_count(Clock, ev.payload, self.rejects, ev.key)
+            if m is not None and m.step >= self.k:
+                self.k = m.step
+                self._tick(m.step, m.time_s)
+
+    # ----------------------------------------------------------------- tick
+    def _tick(self, step: int, t_s: float) -> None:
+        self._activate_due()
+        v_r, w_r, dv_r = reference(self.fleet.leader, t_s)
+        self.bus.put(self.keys.ref, encode(Ref(step=step, time_s=t_s, v_r_mps=v_r, omega_r_radps=w_r, dv_r_mps2=dv_r)))
+        v, w, reason = (0.0, 0.0, "estop") if self.estop else (v_r, w_r, "")
+        self.bus.put(self.keys.cmd(LEADER_ID), encode(Command(robot=LEADER_ID, step=step, time_s=t_s, v_mps=v,
+                                                              omega_radps=w, reason=reason)))
+        self.ticks += 1
+        now = time.monotonic()
+        if now - self._last_announce > ANNOUNCE_PERIOD_S:
+            self._last_announce = now
+            self._announce(self.pending or self.formation)
+
+    def run(self, stop: threading.Event) -> dict:
+        self.declare()
+        dt = self.fleet.dt_s
+        if self.mode == "lockstep":
+            while not stop.is_set():
+                ev = self.bus.next_event(0.2)
+                if ev is not None:
+                    for e in [ev] + self.bus.drain():
+                        self._handle(e)
+        else:
+            start = time.monotonic()
+            next_t = start
+            misses = 0
+            while not stop.is_set():
+                for e in self.bus.drain():
+                    self._handle(e)
+                self._tick(self.k, self.k * dt)
+                self.k += 1
+                next_t += dt
+                delay = next_t - time.monotonic()
+                if delay < -0.5 * dt:
+                    misses += 1
+                    # stay on the reference's own time base: k*dt; do not burst
+                    next_t = time.monotonic()
+                elif delay > 0:
+                    stop.wait(delay)
+        self.bus.put(self.keys.cmd(LEADER_ID), encode(Command(robot=LEADER_ID, step=self.k, time_s=self.k * dt,
+                                                              v_mps=0.0, omega_radps=0.0, reason="leader stopping")))
+        return {"role": "leader", "ticks": self.ticks, "formation_version": self.formation.version,
+                "rejected_messages": self.rejects.snapshot()}

@@ -1,0 +1,61 @@
+"""What every fleet process shares: stop on SIGINT/SIGTERM, logging, the stats file."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+
+def install_stop(stop: threading.Event | None = None) -> threading.Event:
+    """A stop event set by SIGINT or SIGTERM (the loops check it; sessions close in finally)."""
+    stop = stop or threading.Event()
+
+    def handler(signum, _frame):
+        logging.getLogger("fleet").info("signal %s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def setup_logging(name: str, level: str | None = None) -> logging.Logger:
+    logging.basicConfig(
+        level=getattr(logging, (level or os.environ.get("FLEET_LOG", "INFO")).upper(), logging.INFO),
+        format=f"%(asctime)s {name} %(levelname)s %(name)s: %(message)s",
+    )
+    return logging.getLogger(name)
+
+
+def write_json_atomic(path: str | Path | None, data: dict) -> None:
+    if not path:
+        return
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=float))
+    os.replace(tmp, path)
+
+
+class RateMeter:
+    """Measured loop rate over a sliding window (for status)."""
+
+    def __init__(self, window: int = 50):
+        self.window = window
+        self.times: list[float] = []
+
+    def tick(self, now: float | None = None) -> None:
+        self.times.append(time.monotonic() if now is None else now)
+        if len(self.times) > self.window:
+            del self.times[0]
+
+    @property
+    def hz(self) -> float:
+        if len(self.times) < 2:
+            return 0.0
+        span = self.times[-1] - self.times[0]
+        return (len(self.times) - 1) / span if span > 0 else 0.0
