@@ -1,0 +1,660 @@
+"""Record a run to MCAP, so it can be replayed in Foxglove and re-summarised later.
+
+One file holds everything needed to rebuild a run's summary and plots:
+
+- a metadata record ``run`` written at start (fleet name, mode, seed, dt_s, ...),
+  the fleet file as the attachment ``fleet.toml``, and a metadata record
+  ``run_end`` written by `Recorder.close` (wall time, duration, extras);
+- one channel per key expression seen (topic = the key expression itself,
+  message encoding ``json``, schema = the JSON Schema of the pydantic model the
+  key carries, see `schema_for_key`); payload bytes are written as they came;
+- ground truth (`Truth`) on ``mocap/<fleet>/truth``, and the same poses as
+  ``foxglove.PosesInFrame`` on ``/robots/poses`` and ``foxglove.FrameTransforms``
+  (world -> robot<id>) on ``/tf``, so a run opens in Foxglove's 3D panel.
+
+Time base (``log_time``, ns): in ``lockstep`` mode the sim time (from the
+world's ``clock`` messages as they pass through the recorder, and from
+`Truth.time_s` for ground truth); in ``realtime`` mode the wall clock
+(``time.time_ns()``). Callers may always pass ``log_time_ns`` explicitly.
+
+`RecorderTap` drains a bus's event queue into a recorder, from its own thread
+(`start`/`stop`) or from the owner's loop (`pump`). Bus callbacks only enqueue,
+so the tap never does work on a Zenoh thread.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import queue
+import threading
+import time
+import tomllib
+from pathlib import Path
+from typing import Callable, Iterable
+
+from mcap.writer import CompressionType, Writer
+
+from shared.bus import Bus, Event, Handle
+from shared.fleetfile import FleetFile, load_fleet, parse_fleet
+from shared.messages import (
+    Clock,
+    Command,
+    Estimate,
+    Estop,
+    Formation,
+    Message,
+    MocapFrame,
+    Ref,
+    Sense,
+    Truth,
+    encode,
+)
+
+RECORDING_FORMAT = "fleet-recording/1"
+PROFILE = ""  # no ROS profile: plain JSON channels
+POSES_TOPIC = "/robots/poses"
+TF_TOPIC = "/tf"
+WORLD_FRAME = "world"
+FLEET_ATTACHMENT = "fleet.toml"
+RUN_METADATA = "run"
+RUN_END_METADATA = "run_end"
+
+# ------------------------------------------------------------------ schemas
+
+_FLEET_MODELS: dict[str, type[Message]] = {
+    "ref": Ref,
+    "formation": Formation,
+    "estop": Estop,
+    "clock": Clock,
+}
+_FLEET_PER_ROBOT: dict[str, type[Message]] = {
+    "est": Estimate,
+    "sense": Sense,
+    "cmd": Command,
+}
+_MOCAP_MODELS: dict[str, type[Message]] = {
+    "frames": MocapFrame,
+    "truth": Truth,
+}
+
+UNKNOWN_SCHEMA_NAME = "fleet.Unknown"
+UNKNOWN_SCHEMA: dict = {
+    "title": UNKNOWN_SCHEMA_NAME,
+    "description": "A key expression the recorder has no model for; payload recorded as received.",
+    "type": "object",
+    "additionalProperties": True,
+}
+
+LIVELINESS_SCHEMA_NAME = "fleet.Liveliness"
+LIVELINESS_SCHEMA: dict = {
+    "title": LIVELINESS_SCHEMA_NAME,
+    "description": "A liveliness token appeared (alive=true) or disappeared (alive=false) on this key.",
+    "type": "object",
+    "properties": {"alive": {"type": "boolean"}},
+    "required": ["alive"],
+}
+
+
+def _time_schema(description: str) -> dict:
+    return {
+        "type": "object",
+        "title": "time",
+        "properties": {
+            "sec": {"type": "integer", "minimum": 0},
+            "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+        },
+        "description": description,
+    }
+
+
+def _vector3_schema(description: str) -> dict:
+    return {
+        "title": "foxglove.Vector3",
+        "description": description,
+        "type": "object",
+        "properties": {
+            "x": {"type": "number", "description": "x coordinate length"},
+            "y": {"type": "number", "description": "y coordinate length"},
+            "z": {"type": "number", "description": "z coordinate length"},
+        },
+        "required": ["x", "y", "z"],
+    }
+
+
+def _quaternion_schema(description: str) -> dict:
+    return {
+        "title": "foxglove.Quaternion",
+        "description": description,
+        "type": "object",
+        "properties": {
+            "x": {"type": "number", "description": "x value"},
+            "y": {"type": "number", "description": "y value"},
+            "z": {"type": "number", "description": "z value"},
+            "w": {"type": "number", "description": "w value"},
+        },
+        "required": ["x", "y", "z", "w"],
+    }
+
+
+POSES_IN_FRAME_SCHEMA: dict = {
+    "title": "foxglove.PosesInFrame",
+    "description": "An array of timestamped poses for an object or reference frame in 3D space",
+    "type": "object",
+    "properties": {
+        "timestamp": _time_schema("Timestamp of pose"),
+        "frame_id": {"type": "string", "description": "Frame of reference for pose position and orientation"},
+        "poses": {
+            "type": "array",
+            "items": {
+                "title": "foxglove.Pose",
+                "description": "A position and orientation for an object or reference frame in 3D space",
+                "type": "object",
+                "properties": {
+                    "position": _vector3_schema("Point denoting position in 3D space"),
+                    "orientation": _quaternion_schema("Quaternion denoting orientation in 3D space"),
+                },
+                "required": ["position", "orientation"],
+            },
+            "description": "Poses in 3D space",
+        },
+    },
+    "required": ["timestamp", "frame_id", "poses"],
+}
+
+FRAME_TRANSFORMS_SCHEMA: dict = {
+    "title": "foxglove.FrameTransforms",
+    "description": "An array of FrameTransform messages",
+    "type": "object",
+    "properties": {
+        "transforms": {
+            "type": "array",
+            "items": {
+                "title": "foxglove.FrameTransform",
+                "description": "A transform between two reference frames in 3D space",
+                "type": "object",
+                "properties": {
+                    "timestamp": _time_schema("Timestamp of transform"),
+                    "parent_frame_id": {"type": "string", "description": "Name of the parent frame"},
+                    "child_frame_id": {"type": "string", "description": "Name of the child frame"},
+                    "translation": _vector3_schema(
+                        "Translation component of the transform, the position of the child frame's origin "
+                        "in the parent frame"
+                    ),
+                    "rotation": _quaternion_schema(
+                        "Rotation component of the transform, the orientation of the child frame in the parent frame"
+                    ),
+                },
+                "required": ["timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"],
+            },
+            "description": "Array of transforms",
+        }
+    },
+    "required": ["transforms"],
+}
+
+
+def model_for_key(key: str) -> type[Message] | None:
+    """The pydantic model a key expression carries (None if the recorder does not know it).
+
+    Fleet network `fleet/<name>/...`: ref, est/<id>, sense/<id>, cmd/<id>, formation,
+    estop, clock. Mocap network `mocap/<name>/...`: frames, truth."""
+    parts = str(key).split("/")
+    if len(parts) < 3:
+        return None
+    net, rest = parts[0], parts[2:]
+    if net == "fleet":
+        if len(rest) == 1:
+            return _FLEET_MODELS.get(rest[0])
+        if len(rest) == 2:
+            return _FLEET_PER_ROBOT.get(rest[0])
+    elif net == "mocap" and len(rest) == 1:
+        return _MOCAP_MODELS.get(rest[0])
+    return None
+
+
+def schema_for_key(key: str) -> tuple[str, dict]:
+    """(schema name, JSON Schema) recorded for a key expression."""
+    model = model_for_key(key)
+    if model is None:
+        return UNKNOWN_SCHEMA_NAME, UNKNOWN_SCHEMA
+    schema = model.model_json_schema()
+    schema.setdefault("title", model.__name__)
+    return f"fleet.{model.__name__}", schema
+
+
+def yaw_quaternion(theta: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation by theta about +z."""
+    half = 0.5 * theta
+    return (0.0, 0.0, math.sin(half), math.cos(half))
+
+
+def _stamp(ns: int) -> dict:
+    ns = max(0, int(ns))
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+# ------------------------------------------------------------------ fleet file as TOML
+
+
+def _toml_key(k) -> str:
+    k = str(k)
+    if k and all(ch.isalnum() or ch in "_-" for ch in k) and k.isascii():
+        return k
+    return json.dumps(k)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items() if x is not None) + "}"
+    raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+
+def _toml_table(d: dict, path: list[str], out: list[str]) -> None:
+    scalars = {k: v for k, v in d.items() if v is not None and not isinstance(v, dict) and not _is_table_array(v)}
+    tables = {k: v for k, v in d.items() if isinstance(v, dict)}
+    arrays = {k: v for k, v in d.items() if _is_table_array(v)}
+    if path and (scalars or not (tables or arrays)):
+        out.append("")
+        out.append("[" + ".".join(_toml_key(p) for p in path) + "]")
+    for k, v in scalars.items():
+        out.append(f"{_toml_key(k)} = {_toml_value(v)}")
+    for k, v in tables.items():
+        _toml_table(v, path + [str(k)], out)
+    for k, items in arrays.items():
+        for item in items:
+            out.append("")
+            out.append("[[" + ".".join(_toml_key(p) for p in path + [str(k)]) + "]]")
+            for ik, iv in item.items():
+                if iv is not None:
+                    out.append(f"{_toml_key(ik)} = {_toml_value(iv)}")
+
+
+def _is_table_array(v) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+def fleet_to_toml(fleet: FleetFile) -> str:
+    """A fleet file's TOML text that parses back to an equal `FleetFile`."""
+    data = fleet.model_dump(mode="json")
+    data["graph"] = {"edges": [[e.from_, e.to, e.weight] for e in fleet.graph.edges]}
+    out: list[str] = [f"# fleet file {fleet.name!r}, regenerated by shared.recording"]
+    _toml_table(data, [], out)
+    text = "\n".join(out) + "\n"
+    if parse_fleet(tomllib.loads(text), "<regenerated>") != fleet:  # pragma: no cover - a bug in the writer
+        raise ValueError("fleet file did not survive a TOML round trip")
+    return text
+
+
+# ------------------------------------------------------------------ recorder
+
+
+def _pick_compression(name: str) -> CompressionType:
+    name = name.lower()
+    if name == "none":
+        return CompressionType.NONE
+    if name in ("zstd", "auto"):
+        try:
+            import zstandard  # noqa: F401
+
+            return CompressionType.ZSTD
+        except ImportError:
+            if name == "zstd":
+                raise
+    if name in ("lz4", "auto"):
+        try:
+            import lz4.frame  # noqa: F401
+
+            return CompressionType.LZ4
+        except ImportError:
+            if name == "lz4":
+                raise
+    return CompressionType.NONE
+
+
+class Recorder:
+    """Writes one run to an MCAP file. Thread-safe; close it (or use `with`).
+
+    `fleet` is a FleetFile, or the path of a fleet file (its text is then embedded
+    verbatim). With a FleetFile, pass `fleet_toml` to embed the original text;
+    otherwise a TOML equivalent is generated."""
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        fleet: FleetFile | str | os.PathLike,
+        *,
+        mode: str = "lockstep",
+        seed: int | None = None,
+        dt_s: float | None = None,
+        fleet_toml: str | None = None,
+        tolerance_m: float | None = None,
+        metadata: dict[str, str] | None = None,
+        compression: str = "auto",
+        chunk_size: int = 512 * 1024,
+        poses_topic: str = POSES_TOPIC,
+        tf_topic: str = TF_TOPIC,
+    ):
+        if mode not in ("lockstep", "realtime"):
+            raise ValueError(f"mode must be 'lockstep' or 'realtime', not {mode!r}")
+        if not isinstance(fleet, FleetFile):
+            fleet_path = Path(fleet)
+            fleet = load_fleet(fleet_path)
+            fleet_toml = fleet_toml if fleet_toml is not None else fleet_path.read_text()
+        if fleet_toml is None:
+            fleet_toml = fleet_to_toml(fleet)
+        self.fleet = fleet
+        self.mode = mode
+        self.path = Path(path)
+        self.poses_topic = poses_topic
+        self.tf_topic = tf_topic
+        self.robot_ids = [0] + list(fleet.follower_ids)
+        self._lock = threading.Lock()
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._seq: dict[int, int] = {}
+        self._counts: dict[str, int] = {}
+        self._closed = False
+        self._t0_wall = time.monotonic()
+        self._mono_to_wall_s = time.time() - time.monotonic()  # Event.t_s is monotonic
+        self._clock_ns: int | None = None  # lockstep: from clock messages seen in the stream
+        self._truth_ns: int | None = None  # lockstep: from ground truth
+        self._last_ns = 0
+        self._stream = open(self.path, "wb")
+        self._writer = Writer(
+            self._stream,
+            chunk_size=chunk_size,
+            compression=_pick_compression(compression),
+            enable_crcs=True,
+            enable_data_crcs=True,
+        )
+        self._writer.start(profile=PROFILE, library=f"fleet-formation {RECORDING_FORMAT}")
+        meta = {
+            "format": RECORDING_FORMAT,
+            "fleet": fleet.name,
+            "mode": mode,
+            "seed": "" if seed is None else str(int(seed)),
+            "dt_s": repr(float(dt_s if dt_s is not None else fleet.dt_s)),
+            "robots": ",".join(str(i) for i in self.robot_ids),
+            "start_unix_ns": str(time.time_ns()),
+        }
+        if tolerance_m is not None:
+            meta["tolerance_m"] = repr(float(tolerance_m))
+        for k, v in (metadata or {}).items():
+            meta.setdefault(str(k), str(v))
+        self._writer.add_metadata(RUN_METADATA, meta)
+        self._writer.add_attachment(
+            create_time=time.time_ns(), log_time=0, name=FLEET_ATTACHMENT, media_type="application/toml",
+            data=fleet_toml.encode(),
+        )
+        self._truth_key = f"mocap/{fleet.name}/truth"
+        self._clock_suffix = "/clock"
+
+    # ----- time base ------------------------------------------------------------
+    def now_ns(self) -> int:
+        """log_time for a message arriving now: sim time (lockstep) or wall time (realtime)."""
+        if self.mode == "realtime":
+            return time.time_ns()
+        if self._clock_ns is not None:
+            return self._clock_ns
+        if self._truth_ns is not None:
+            return self._truth_ns
+        return 0
+
+    def set_time(self, time_s: float) -> None:
+        """Lockstep: tell the recorder the current sim time (if no clock messages pass through it)."""
+        self._clock_ns = int(round(time_s * 1e9))
+
+    # ----- channels ---------------------------------------------------------------
+    def _schema_id(self, name: str, schema: dict) -> int:
+        sid = self._schemas.get(name)
+        if sid is None:
+            sid = self._writer.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+            self._schemas[name] = sid
+        return sid
+
+    def _channel(self, topic: str, schema_name: str | None = None, schema: dict | Callable[[], dict] | None = None) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            if schema_name is None:
+                schema_name, schema = schema_for_key(topic)
+            elif callable(schema):
+                schema = schema()
+            sid = self._schema_id(schema_name, schema)
+            cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            self._channels[topic] = cid
+            self._seq[cid] = 0
+        return cid
+
+    def _add(self, cid: int, topic: str, payload: bytes, log_time_ns: int) -> None:
+        seq = self._seq[cid] = self._seq[cid] + 1
+        self._writer.add_message(channel_id=cid, log_time=log_time_ns, data=payload, publish_time=log_time_ns, sequence=seq)
+        self._counts[topic] = self._counts.get(topic, 0) + 1
+        if log_time_ns > self._last_ns:
+            self._last_ns = log_time_ns
+
+    # ----- writing ----------------------------------------------------------------
+    def write(self, key: str, payload: bytes, log_time_ns: int | None = None) -> None:
+        """Record one sample as received (payload bytes are written unchanged)."""
+        key = str(key)
+        if self.mode == "lockstep" and key.endswith(self._clock_suffix) and model_for_key(key) is Clock:
+            try:
+                self._clock_ns = int(round(float(json.loads(payload)["time_s"]) * 1e9))
+            except (ValueError, KeyError, TypeError):
+                pass  # recorded anyway; the reader counts it as malformed
+        with self._lock:
+            if self._closed:
+                return
+            if log_time_ns is None:
+                log_time_ns = self.now_ns()
+            self._add(self._channel(key), key, bytes(payload), int(log_time_ns))
+
+    def write_liveliness(self, key: str, alive: bool, log_time_ns: int | None = None) -> None:
+        """Record a liveliness token appearing/disappearing, as JSON on the token's key."""
+        with self._lock:
+            if self._closed:
+                return
+            if log_time_ns is None:
+                log_time_ns = self.now_ns()
+            cid = self._channel(str(key), LIVELINESS_SCHEMA_NAME, LIVELINESS_SCHEMA)
+            self._add(cid, str(key), b'{"alive":true}' if alive else b'{"alive":false}', int(log_time_ns))
+
+    def record_event(self, event: Event, log_time_ns: int | None = None) -> None:
+        """Record a bus Event (samples and liveliness changes; queries are ignored).
+
+        Realtime mode: log_time defaults to the event's receive time (on the wall clock)."""
+        if log_time_ns is None and self.mode == "realtime":
+            log_time_ns = int((event.t_s + self._mono_to_wall_s) * 1e9)
+        if event.kind == "sample":
+            self.write(event.key, event.payload, log_time_ns)
+        elif event.kind in ("alive", "gone"):
+            self.write_liveliness(event.key, event.kind == "alive", log_time_ns)
+
+    def write_truth(self, truth: Truth, log_time_ns: int | None = None) -> None:
+        """Ground truth, on `mocap/<fleet>/truth`, plus Foxglove poses and transforms."""
+        if log_time_ns is None:
+            log_time_ns = time.time_ns() if self.mode == "realtime" else int(round(truth.time_s * 1e9))
+        log_time_ns = int(log_time_ns)
+        stamp = _stamp(log_time_ns)
+        ids = [i for i in self.robot_ids if i in truth.poses] + sorted(set(truth.poses) - set(self.robot_ids))
+        poses, transforms = [], []
+        for rid in ids:
+            x, y, th = truth.poses[rid]
+            qx, qy, qz, qw = yaw_quaternion(th)
+            poses.append(
+                {"position": {"x": x, "y": y, "z": 0.0}, "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}}
+            )
+            transforms.append(
+                {
+                    "timestamp": stamp,
+                    "parent_frame_id": WORLD_FRAME,
+                    "child_frame_id": f"robot{rid}",
+                    "translation": {"x": x, "y": y, "z": 0.0},
+                    "rotation": {"x": qx, "y": qy, "z": qz, "w": qw},
+                }
+            )
+        pif = json.dumps({"timestamp": stamp, "frame_id": WORLD_FRAME, "poses": poses}).encode()
+        tfs = json.dumps({"transforms": transforms}).encode()
+        with self._lock:
+            if self._closed:
+                return
+            if self.mode == "lockstep":
+                self._truth_ns = max(self._truth_ns or 0, log_time_ns)
+            self._add(self._channel(self._truth_key, "fleet.Truth", Truth.model_json_schema), self._truth_key,
+                      encode(truth), log_time_ns)
+            self._add(self._channel(self.poses_topic, "foxglove.PosesInFrame", POSES_IN_FRAME_SCHEMA),
+                      self.poses_topic, pif, log_time_ns)
+            self._add(self._channel(self.tf_topic, "foxglove.FrameTransforms", FRAME_TRANSFORMS_SCHEMA),
+                      self.tf_topic, tfs, log_time_ns)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages written so far, per topic."""
+        with self._lock:
+            return dict(self._counts)
+
+    def close(
+        self,
+        *,
+        wall_time_s: float | None = None,
+        duration_s: float | None = None,
+        min_distance_m: float | None = None,
+        follower_convergence_s: dict[int, float | None] | None = None,
+        extra: dict | None = None,
+    ) -> None:
+        """Finish the file: a `run_end` metadata record (what the summary needs), indexes, footer.
+
+        The keyword arguments are the ones of shared.summary.summarize the harness
+        computed itself (pass the same values, and `report` regenerates the same
+        summary). wall_time_s defaults to the time since the recorder was opened."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            end = {
+                "wall_time_s": repr(float(wall_time_s if wall_time_s is not None else time.monotonic() - self._t0_wall)),
+                "message_count": str(sum(self._counts.values())),
+                "end_unix_ns": str(time.time_ns()),
+            }
+            if duration_s is not None:
+                end["duration_s"] = repr(float(duration_s))
+            if min_distance_m is not None:
+                end["min_distance_m"] = repr(float(min_distance_m))
+            if follower_convergence_s is not None:
+                end["follower_convergence_s_json"] = json.dumps({str(k): v for k, v in follower_convergence_s.items()})
+            if extra is not None:
+                end["extra_json"] = json.dumps(extra, default=str)
+            try:
+                self._writer.add_metadata(RUN_END_METADATA, end)
+                self._writer.finish()
+            finally:
+                self._stream.close()
+
+    def __enter__(self) -> "Recorder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ------------------------------------------------------------------ bus tap
+
+
+class RecorderTap:
+    """Drains a bus's event queue into a recorder.
+
+    The tap subscribes `key_expr` (and watches liveliness under it) on `bus` and
+    consumes `bus.events`: give it a bus of its own (a dedicated session), since it
+    takes every event from that queue. Either `start()` a background thread and
+    `stop()` it, or call `pump()` from the owner's loop. `clock` (-> ns) overrides
+    the recorder's time base for log_time."""
+
+    def __init__(
+        self,
+        recorder: Recorder,
+        bus: Bus,
+        key_expr: str | Iterable[str] | None = None,
+        *,
+        liveliness: bool = True,
+        clock: Callable[[], int] | None = None,
+    ):
+        self.recorder = recorder
+        self.bus = bus
+        if key_expr is None:
+            key_expr = f"fleet/{recorder.fleet.name}/**"
+        exprs = [key_expr] if isinstance(key_expr, str) else list(key_expr)
+        self._clock = clock
+        self._handles: list[Handle] = []
+        for e in exprs:
+            self._handles.append(bus.subscribe(e))
+            if liveliness:
+                self._handles.append(bus.watch_alive(e))
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.recorded = 0
+
+    def _record(self, ev: Event) -> None:
+        self.recorder.record_event(ev, self._clock() if self._clock else None)
+        self.recorded += 1
+
+    def pump(self, max_events: int = 100_000) -> int:
+        """Record what is queued now, without blocking; returns how many events."""
+        n = 0
+        q = self.bus.events
+        while n < max_events:
+            try:
+                ev = q.get_nowait()
+            except queue.Empty:
+                break
+            self._record(ev)
+            n += 1
+        return n
+
+    def _run(self) -> None:
+        q = self.bus.events
+        while not self._stop.is_set():
+            try:
+                ev = q.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            self._record(ev)
+            self.pump(10_000)
+
+    def start(self) -> "RecorderTap":
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="recorder-tap", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self, drain: bool = True) -> None:
+        """Stop the thread (if any), undeclare the subscriptions, record what is still queued."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        for h in self._handles:
+            h.undeclare()
+        self._handles.clear()
+        if drain:
+            self.pump()
+
+    def __enter__(self) -> "RecorderTap":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
