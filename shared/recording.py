@@ -47,8 +47,10 @@ from shared.messages import (
     Message,
     MocapFrame,
     Ref,
+    Rejected,
     Sense,
     Truth,
+    decode,
     encode,
 )
 
@@ -450,9 +452,17 @@ class Recorder:
 
     # ----- writing ----------------------------------------------------------------
     def write(self, key: str, payload: bytes, log_time_ns: int | None = None) -> None:
-        """Record one sample as received (payload bytes are written unchanged)."""
+        """Record one sample as received (payload bytes are written unchanged).
+
+        Ground truth arriving this way (`mocap/<fleet>/truth`, e.g. from the world's
+        --publish-truth) also gets its Foxglove poses and transforms."""
         key = str(key)
-        if self.mode == "lockstep" and key.endswith(self._clock_suffix) and model_for_key(key) is Clock:
+        if key == self._truth_key:
+            truth = decode(Truth, payload)
+            if not isinstance(truth, Rejected):
+                self._truth(truth, bytes(payload), log_time_ns)
+                return
+        elif self.mode == "lockstep" and key.endswith(self._clock_suffix) and model_for_key(key) is Clock:
             try:
                 self._clock_ns = int(round(float(json.loads(payload)["time_s"]) * 1e9))
             except (ValueError, KeyError, TypeError):
@@ -486,7 +496,12 @@ class Recorder:
             self.write_liveliness(event.key, event.kind == "alive", log_time_ns)
 
     def write_truth(self, truth: Truth, log_time_ns: int | None = None) -> None:
-        """Ground truth, on `mocap/<fleet>/truth`, plus Foxglove poses and transforms."""
+        """Ground truth, on `mocap/<fleet>/truth`, plus Foxglove poses and transforms.
+
+        log_time defaults to truth.time_s (lockstep) or the wall clock (realtime)."""
+        self._truth(truth, encode(truth), log_time_ns)
+
+    def _truth(self, truth: Truth, payload: bytes, log_time_ns: int | None) -> None:
         if log_time_ns is None:
             log_time_ns = time.time_ns() if self.mode == "realtime" else int(round(truth.time_s * 1e9))
         log_time_ns = int(log_time_ns)
@@ -516,7 +531,7 @@ class Recorder:
             if self.mode == "lockstep":
                 self._truth_ns = max(self._truth_ns or 0, log_time_ns)
             self._add(self._channel(self._truth_key, "fleet.Truth", Truth.model_json_schema), self._truth_key,
-                      encode(truth), log_time_ns)
+                      payload, log_time_ns)
             self._add(self._channel(self.poses_topic, "foxglove.PosesInFrame", POSES_IN_FRAME_SCHEMA),
                       self.poses_topic, pif, log_time_ns)
             self._add(self._channel(self.tf_topic, "foxglove.FrameTransforms", FRAME_TRANSFORMS_SCHEMA),

@@ -26,7 +26,7 @@ from shared.messages import Formation, Rejected, Truth, decode
 from shared.recording import FLEET_ATTACHMENT, RUN_END_METADATA, RUN_METADATA, model_for_key
 
 
-class RecordingError(Exception):
+class RecordingError(ValueError):
     """A recording cannot be read: corrupt (CRC), truncated, not MCAP, or not one of ours."""
 
 
@@ -73,10 +73,11 @@ class Run:
 
     @property
     def duration_s(self) -> float:
+        """As the recorder was told at close; else the last ground-truth time (the harness's convention)."""
         s = self.end_metadata.get("duration_s")
         if s:
             return float(s)
-        return float(self.times_s[-1] - self.times_s[0]) if len(self.times_s) else 0.0
+        return float(self.times_s[-1]) if len(self.times_s) else 0.0
 
     @property
     def tolerance_m(self) -> float | None:

@@ -83,7 +83,7 @@ def _truth_poses(fleet):
     return ids, times, poses
 
 
-def _record(path, fleet_path, *, compression="auto", close=True, **close_kw):
+def _record(path, fleet_path, *, compression="auto", close=True, truth_via="write_truth", **close_kw):
     """A small lockstep run: ground truth + fleet messages through an in-memory bus and a tap."""
     fleet = load_fleet(fleet_path)
     keys = Keys(fleet.name)
@@ -92,6 +92,11 @@ def _record(path, fleet_path, *, compression="auto", close=True, **close_kw):
     pub, rec_bus = net.bus(), net.bus()
     rec = Recorder(path, fleet_path, mode="lockstep", seed=7, tolerance_m=0.25, compression=compression)
     tap = RecorderTap(rec, rec_bus)  # pumped from this loop (single-threaded, deterministic)
+    mocap_pub = mocap_tap = None
+    if truth_via == "bus":  # as the harness does: the world publishes truth on the mocap network
+        mocap = MemoryNetwork()
+        mocap_pub = mocap.bus()
+        mocap_tap = RecorderTap(rec, mocap.bus(), keys.truth, liveliness=False)
     line = fleet.formations.shapes["line"]
     tri = fleet.formations.shapes["triangle"]
     for k in range(STEPS):
@@ -112,7 +117,11 @@ def _record(path, fleet_path, *, compression="auto", close=True, **close_kw):
         pub.put(f"fleet/{fleet.name}/status/debug", b'{"note": "not a known key"}')
         tap.pump()
         truth = Truth(step=k, time_s=t, poses={rid: tuple(poses[k, n]) for n, rid in enumerate(ids)})
-        rec.write_truth(truth)
+        if mocap_pub is not None:
+            mocap_pub.put(keys.truth, encode(truth))
+            mocap_tap.pump()
+        else:
+            rec.write_truth(truth)
     token = pub.token(keys.alive("agent", 1))
     tap.pump()
     token.undeclare()
@@ -147,9 +156,10 @@ def _same(a, b, path="summary"):
 # ------------------------------------------------------------------ tests
 
 
-def test_read_back_truth_formations_counts(tmp_path, fleet_path):
+@pytest.mark.parametrize("truth_via", ["write_truth", "bus"])
+def test_read_back_truth_formations_counts(tmp_path, fleet_path, truth_via):
     path = tmp_path / "run.mcap"
-    rec, fleet, ids, times, poses = _record(path, fleet_path)
+    rec, fleet, ids, times, poses = _record(path, fleet_path, truth_via=truth_via)
     run = read_recording(path)
     assert run.fleet == fleet
     assert run.fleet_toml == FLEET_TOML  # embedded verbatim
@@ -220,9 +230,10 @@ def test_channels_schemas(tmp_path, fleet_path):
     assert summary.schemas[by_topic[f"fleet/{fleet.name}/status/debug"].schema_id].name == "fleet.Unknown"
 
 
-def test_foxglove_messages_valid(tmp_path, fleet_path):
+@pytest.mark.parametrize("truth_via", ["write_truth", "bus"])
+def test_foxglove_messages_valid(tmp_path, fleet_path, truth_via):
     path = tmp_path / "run.mcap"
-    _, fleet, ids, times, poses = _record(path, fleet_path)
+    _, fleet, ids, times, poses = _record(path, fleet_path, truth_via=truth_via)
     pif = [json.loads(d) for _, _, d in iter_messages(path, {POSES_TOPIC})]
     tfs = [json.loads(d) for _, _, d in iter_messages(path, {TF_TOPIC})]
     assert len(pif) == len(tfs) == STEPS
