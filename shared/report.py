@@ -22,7 +22,7 @@ from typing import Iterator
 import numpy as np
 
 from shared.fleetfile import FleetFile, FleetFileError, parse_fleet
-from shared.messages import Formation, Rejected, Truth, decode
+from shared.messages import Estimate, Formation, Rejected, Truth, decode
 from shared.recording import FLEET_ATTACHMENT, RUN_END_METADATA, RUN_METADATA, model_for_key
 
 
@@ -51,6 +51,7 @@ class Run:
     start_ns: int = 0
     end_ns: int = 0
     truncated: bool = False
+    estimates: np.ndarray | None = None  # (T, N, 4) published (ê^x, ê^y, ŝ, ĉ) per truth sample; None if no est/*
 
     @property
     def mode(self) -> str:
@@ -186,6 +187,8 @@ def read_recording(path: str | os.PathLike, *, allow_truncated: bool = False) ->
     truth_rows: dict[int, tuple[float, dict]] = {}
     formations: dict[int, Formation] = {}
     rejected: dict[str, int] = {}
+    est_raw: list[tuple[str, int, bytes]] = []
+    truth_log_ns: dict[int, int] = {}
     start_ns = end_ns = None
 
     for rec in _records(path, allow_truncated, state):
@@ -198,12 +201,15 @@ def read_recording(path: str | os.PathLike, *, allow_truncated: bool = False) ->
             start_ns = t if start_ns is None or t < start_ns else start_ns
             end_ns = t if end_ns is None or t > end_ns else end_ns
             model = _kind(topic)
-            if model is Truth:
+            if model is Estimate:
+                est_raw.append((topic, t, rec.data))
+            elif model is Truth:
                 msg = decode(Truth, rec.data)
                 if isinstance(msg, Rejected):
                     rejected[topic] = rejected.get(topic, 0) + 1
                 else:
                     truth_rows[msg.step] = (msg.time_s, msg.poses)
+                    truth_log_ns[msg.step] = t
             elif model is Formation:
                 msg = decode(Formation, rec.data)
                 if isinstance(msg, Rejected):
@@ -240,6 +246,9 @@ def read_recording(path: str | os.PathLike, *, allow_truncated: bool = False) ->
             if n is not None:
                 poses[k, n] = pose
 
+    mode = metadata[RUN_METADATA].get("mode", "lockstep")
+    estimates = _estimates(fleet, est_raw, steps, np.array([truth_log_ns[int(k)] for k in steps], dtype=np.int64),
+                           by_step=(mode == "lockstep"), rejected=rejected)
     ordered = sorted(formations.values(), key=lambda f: (f.activation_time_s, f.version))
     spans = _spans(fleet, ordered, float(times[0]) if len(times) else 0.0, _parse_dt(metadata[RUN_METADATA], fleet))
 
@@ -260,12 +269,57 @@ def read_recording(path: str | os.PathLike, *, allow_truncated: bool = False) ->
         start_ns=start_ns or 0,
         end_ns=end_ns or 0,
         truncated=bool(state.get("truncated")),
+        estimates=estimates,
     )
 
 
 def _kind(topic: str):
     model = model_for_key(topic)
-    return model if model in (Truth, Formation) else None
+    return model if model in (Truth, Formation, Estimate) else None
+
+
+_EST_FIELDS = ("ex_hat_m", "ey_hat_m", "s_hat", "c_hat")
+
+
+def _estimates(fleet: FleetFile, raw: list[tuple[str, int, bytes]], steps: np.ndarray, truth_log_ns: np.ndarray,
+               *, by_step: bool, rejected: dict[str, int]) -> np.ndarray | None:
+    """(T, N, 4) the followers' published estimates at each truth sample (NaN where none).
+
+    Lockstep: the estimate of step k (the state at the start of step k) goes with
+    truth step k. Realtime: the latest estimate logged at or before each truth sample."""
+    if not raw or len(steps) == 0:
+        return None
+    col = {rid: n for n, rid in enumerate(fleet.follower_ids)}
+    row_of_step = {int(k): n for n, k in enumerate(steps)}
+    out = np.full((len(steps), len(col), 4), np.nan)
+    if not by_step:
+        order = np.argsort(truth_log_ns, kind="stable")
+        sorted_ns = truth_log_ns[order]
+    for topic, t_ns, data in raw:
+        try:
+            m = json.loads(data)
+            rid = col.get(int(topic.rsplit("/", 1)[-1]))
+            vals = [float(m[f]) for f in _EST_FIELDS]
+            step = int(m["step"])
+        except (ValueError, KeyError, TypeError):
+            rejected[topic] = rejected.get(topic, 0) + 1
+            continue
+        if rid is None:
+            continue
+        if by_step:
+            n = row_of_step.get(step)
+            if n is not None:
+                out[n, rid] = vals
+        else:  # first truth sample logged at or after this estimate; forward-filled below
+            k = int(np.searchsorted(sorted_ns, t_ns, side="left"))
+            if k < len(order):
+                n = int(order[k])
+                out[n, rid] = vals
+    if not by_step:  # zero-order hold
+        for n in range(1, len(steps)):
+            hole = np.isnan(out[n])
+            out[n][hole] = out[n - 1][hole]
+    return out
 
 
 def _parse_dt(meta: dict[str, str], fleet: FleetFile) -> float:
@@ -320,7 +374,9 @@ def _plot(run: Run, plots_dir: Path) -> list[Path]:
     from sim import plots
 
     plots_dir.mkdir(parents=True, exist_ok=True)
-    return plots.write_plots(run.fleet, run.times_s, run.poses, out_dir=plots_dir)
+    return plots.write_plots(run.fleet, run.times_s, run.poses, plots_dir, estimates=run.estimates,
+                             formation_spans=run.formation_spans,
+                             title=f"fleet {run.fleet.name} ({run.mode}, seed {run.seed}) from {run.path.name}")
 
 
 def report(

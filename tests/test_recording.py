@@ -112,7 +112,7 @@ def _record(path, fleet_path, *, compression="auto", close=True, truth_via="writ
             pub.put(keys.formation, encode(f1))
         for rid in fleet.follower_ids:
             pub.put(keys.cmd(rid), encode(Command(robot=rid, step=k, time_s=t, v_mps=0.1, omega_radps=0.2)))
-            pub.put(keys.est(rid), encode(Estimate(robot=rid, step=k, time_s=t, ex_hat_m=0.0, ey_hat_m=0.0,
+            pub.put(keys.est(rid), encode(Estimate(robot=rid, step=k, time_s=t, ex_hat_m=0.01 * k + rid, ey_hat_m=-0.5,
                                                    s_hat=0.0, c_hat=1.0, formation_version=0, group="A")))
         pub.put(f"fleet/{fleet.name}/status/debug", b'{"note": "not a known key"}')
         tap.pump()
@@ -178,6 +178,10 @@ def test_read_back_truth_formations_counts(tmp_path, fleet_path, truth_via):
     assert run.counts[f"fleet/{fleet.name}/status/debug"] == STEPS
     assert run.counts[k.alive("agent", 1)] == 2  # appeared, then gone
     assert run.counts == rec.counts
+    assert run.estimates.shape == (STEPS, 3, 4)
+    for n, rid in enumerate(fleet.follower_ids):  # lockstep: est of step k goes with truth step k
+        np.testing.assert_array_equal(run.estimates[:, n, 0], 0.01 * np.arange(STEPS) + rid)
+    np.testing.assert_array_equal(run.estimates[..., 1:], np.broadcast_to([-0.5, 0.0, 1.0], (STEPS, 3, 3)))
     assert not run.rejected and not run.truncated
 
 
@@ -308,7 +312,8 @@ def test_report_plots(tmp_path, fleet_path):
     _record(path, fleet_path)
     plots = tmp_path / "plots"
     report(path, plots_dir=plots)
-    assert any(plots.glob("*.png"))
+    assert {p.name for p in plots.glob("*.png")} >= {"trajectories.png", "errors.png", "distances.png",
+                                                      "estimates.png"}
 
 
 def _first_chunk(path):
@@ -375,3 +380,25 @@ def test_unclosed_recording_recoverable(tmp_path, fleet_path):
         read_recording(crashed)
     run = read_recording(crashed, allow_truncated=True)
     assert run.truncated and run.fleet == fleet and run.mode == "lockstep"
+
+
+def test_realtime_estimates_hold_last(tmp_path, fleet_path):
+    """Realtime: each truth sample gets the latest estimate logged at or before it."""
+    from shared.report import _estimates
+
+    fleet = load_fleet(fleet_path)
+    steps = np.arange(4)
+    truth_ns = np.array([0, 100, 200, 300])
+
+    def est(rid, x):
+        return encode(Estimate(robot=rid, step=99, time_s=0.0, ex_hat_m=x, ey_hat_m=0.0, s_hat=0.0, c_hat=1.0,
+                               formation_version=0, group="A"))
+
+    raw = [("fleet/tiny/est/1", 50, est(1, 1.0)), ("fleet/tiny/est/1", 90, est(1, 2.0)),
+           ("fleet/tiny/est/2", 100, est(2, 5.0)), ("fleet/tiny/est/1", 250, est(1, 3.0)),
+           ("fleet/tiny/est/1", 260, b"not json")]
+    rejected: dict = {}
+    out = _estimates(fleet, raw, steps, truth_ns, by_step=False, rejected=rejected)
+    np.testing.assert_array_equal(out[:, 0, 0], [np.nan, 2.0, 2.0, 3.0])
+    np.testing.assert_array_equal(out[:, 1, 0], [np.nan, 5.0, 5.0, 5.0])
+    assert np.isnan(out[:, 2]).all() and rejected == {"fleet/tiny/est/1": 1}
