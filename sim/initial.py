@@ -256,7 +256,7 @@ def grid_offsets(n_followers: int, spacing_m: float = 0.6) -> dict[int, tuple[fl
     """Offsets on a square grid with the leader at its corner (0, 0): d_i0 = (spacing c, -spacing r)."""
     cols = math.ceil(math.sqrt(n_followers + 1))
     cells = [(r, c) for r in range(cols + 1) for c in range(cols)][1 : n_followers + 1]
-    return {i + 1: (spacing_m * c, -spacing_m * r) for i, (r, c) in enumerate(cells)}
+    return {i + 1: (spacing_m * c, -spacing_m * r + 0.0) for i, (r, c) in enumerate(cells)}  # + 0.0: no -0.0
 
 
 def random_tree_fleet_dict(n_followers: int, seed: int = 0, name: str | None = None, **top) -> dict:
