@@ -376,7 +376,7 @@ def _plot(run: Run, plots_dir: Path) -> list[Path]:
     plots_dir.mkdir(parents=True, exist_ok=True)
     return plots.write_plots(run.fleet, run.times_s, run.poses, plots_dir, estimates=run.estimates,
                              formation_spans=run.formation_spans,
-                             title=f"fleet {run.fleet.name} ({run.mode}, seed {run.seed}) from {run.path.name}")
+                             title=f"{run.fleet.name} ({run.mode}, seed {run.seed})")
 
 
 def report(
