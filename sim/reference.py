@@ -126,14 +126,13 @@ class _Sim:
             est = np.array([[st.estimates_b[i] for i in b_ids] for st in initials], dtype=float)  # (S, nB, 4)
             self.pub[:, :, 1 + self.nA:] = np.moveaxis(est, -1, 0)
 
-        # group-B consensus edges (j -> i, i in B), sorted by receiver so np.add.reduceat sums each robot's terms
+        # group-B consensus edges (j -> i, i in B), sorted by receiver
         edges = sorted(((index[i], index[j], w) for i in b_ids for j, w in fleet.in_neighbours(i).items()),
                        key=lambda e: e[0])
         self.dst = np.array([e[0] for e in edges], dtype=np.intp)
         self.src = np.array([e[1] for e in edges], dtype=np.intp)
         self.w = np.array([e[2] for e in edges], dtype=float)
-        self.seg = np.searchsorted(self.dst, np.arange(1 + self.nA, self.n)) if edges else np.zeros(0, np.intp)
-        self.dst_b = self.dst - (1 + self.nA)  # receiver's position within group B
+        self.flat_dst = ((self.dst - (1 + self.nA)) + self.nB * np.arange(S)[:, None]).ravel()  # (run, B robot)
         self.dij = self.d[:, self.dst - 1] - self.d[:, self.src - 1]  # (2, E): d_i0 - d_j0
 
         self.delay = int(round(opt.delay_s / self.dt)) if opt.delay_s > 0 else 0
@@ -197,10 +196,11 @@ class _Sim:
 
     def _neighbour_estimates(self, k: int) -> np.ndarray:
         """(4, S, E) the estimates each B robot receives from its in-neighbours at tick k."""
-        if self.delay:
-            slot = k % (self.delay + 1)
-            self.hist[slot] = self.pub
-            sent = self.hist[(k - self.delay) % (self.delay + 1)] if k >= self.delay else self.hist_0
+        if self.delay:  # ring buffer of published estimates; before tick D everyone still sees tick 0's
+            if k == 0:
+                self.hist[:] = self.pub
+            self.hist[k % (self.delay + 1)] = self.pub
+            sent = self.hist[(k - self.delay) % (self.delay + 1)]
         else:
             sent = self.pub
         got = sent.take(self.src, axis=2)
@@ -228,8 +228,7 @@ class _Sim:
         last_bad = np.full((S, N), -1, dtype=np.int64)
         self._init_pairs()
         if self.delay:
-            self.hist = np.repeat(self.pub[None], self.delay + 1, axis=0)
-            self.hist_0 = self.hist[0].copy()
+            self.hist = np.empty((self.delay + 1,) + self.pub.shape)
         A, B = slice(1, 1 + nA), slice(1 + nA, self.n)
         dA, dB = self.d[:, :nA], self.d[:, nA:]
         Vc, Wc = np.empty((S, self.n)), np.empty((S, self.n))
@@ -328,10 +327,8 @@ class _Sim:
         terms = laws.consensus_terms(self.w, ei[0], ei[1], ei[2], ei[3], nb[0], nb[1], nb[2], nb[3],
                                      xm.take(src, axis=1) - xm.take(dst, axis=1), ym.take(src, axis=1) - ym.take(dst, axis=1),
                                      self.dij[0], self.dij[1])
-        if self.S == 1:  # np.bincount is the fastest sum per receiver; both sum each robot's edges in order
-            sums = [np.bincount(self.dst_b, tq[0], self.nB)[None] for tq in terms]
-        else:
-            sums = np.add.reduceat(np.stack(terms), self.seg, axis=-1)  # (4, S, nB)
+        size = self.S * self.nB  # per-receiver sums, in edge order (as an agent sums its neighbours)
+        sums = [np.bincount(self.flat_dst, tq.ravel(), size).reshape(self.S, self.nB) for tq in terms]
         B = slice(1 + self.nA, self.n)
         eB = e[:, :, B]
         rates = laws.group_b_observer_rates(eB[0], eB[1], eB[2], eB[3], sB, cB, vB, v_r, w_r,
