@@ -107,7 +107,9 @@ class AgentCore:
     def ensure_group(self, sense: Sense, ref: Ref | None) -> None:
         """The group follows from whether the robot senses the leader; initialise its observer."""
         group = "A" if _find(sense.neighbours, LEADER_ID) is not None else "B"
-        if group == self.group:
+        if self.group is not None:
+            # the group is fixed by the first sensing; a group-A robot that loses sight of the
+            # leader (occlusion) stops instead of turning into group B
             return
         self.group = group
         init = self.initial or {}
@@ -136,6 +138,9 @@ class AgentCore:
         self.ensure_group(sense, ref)
         g = self.g
         s, c = sense.s, sense.c
+        held = self._held(step, time_s, sense)
+        if held is not None:
+            return held
         v_r, w_r, dv_r = ref.v_r_mps, ref.omega_r_radps, ref.dv_r_mps2
         self._last_a_vr = g.a * v_r
         self.maybe_switch(ref.step, s, c)
@@ -190,6 +195,18 @@ class AgentCore:
         cmd = Command(robot=self.robot_id, step=step, time_s=time_s, v_mps=v, omega_radps=w, reason=reason,
                       sense_time_s=sense.time_s)
         return StepResult(cmd, est_next, self.group, used)
+
+    def _held(self, step: int, time_s: float, sense: Sense) -> StepResult | None:
+        """Zero command, observer held, when this tick's sensing cannot be trusted."""
+        reason = None
+        if sense.age_s > self.fleet.safety.sense_timeout_s:
+            reason = f"stale sensing: own pose {sense.age_s:.3f} s old"
+        elif self.group == "A" and _find(sense.neighbours, LEADER_ID) is None:
+            reason = "leader not sensed"
+        if reason is None:
+            return None
+        nxt = self.estimate_now(step + 1, time_s + self.fleet.dt_s) if self.group == "B" else None
+        return StepResult(self.zero(step, time_s, reason, sense.time_s), nxt, self.group)
 
     def zero(self, step: int, time_s: float, reason: str, sense_time_s: float | None = None) -> Command:
         return Command(robot=self.robot_id, step=step, time_s=time_s, v_mps=0.0, omega_radps=0.0, reason=reason,

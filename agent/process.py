@@ -5,9 +5,10 @@ senses) and tracks who is up with liveliness tokens; nothing about the graph is
 configured in the process. Two time modes share the core:
 
 - lockstep: step k runs when sense[k], ref[k] and est[k] of every live neighbour
-  are in; est[k] is published when the world's clock[k] arrives;
-- realtime: every 1/rate_hz on the wall clock, act on the latest inputs, with the
-  watchdogs of ARCHITECTURE.md (stale sensing or reference → zero command).
+  are in (est[0] goes out once ref[0] shows the run has begun);
+- realtime: every 1/rate_hz on the wall clock (aligned to fresh sensing), act on the
+  latest inputs, with the watchdogs of ARCHITECTURE.md (stale sensing or reference →
+  zero command).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from agent.core import AgentCore
 from shared.bus import Bus, Event
 from shared.fleetfile import LEADER_ID, FleetFile
 from shared.keys import Keys
-from shared.messages import Clock, Estimate, Estop, Formation, Ref, Sense, encode
+from shared.messages import Estimate, Estop, Formation, Ref, Sense, encode
 from shared.proc import RateMeter
 from shared.rejects import RejectCounter, decode_or_count
 
@@ -63,9 +64,11 @@ class Agent:
         # lockstep: buffers by step
         self.senses: dict[int, Sense] = {}
         self.refs: dict[int, Ref] = {}
-        self.clocks: set[int] = set()
         self.ests: dict[int, dict[int, Estimate]] = {}
         self.k = 0
+        self._a_published = -1
+        self._started = False
+        self.published_est = 0
         self.health = "starting"
         self._last_status = 0.0
 
@@ -76,8 +79,6 @@ class Agent:
         b.subscribe(k.ref)
         b.subscribe(k.formation)
         b.subscribe(k.estop)
-        if self.mode == "lockstep":
-            b.subscribe(k.clock)
         b.watch_alive(f"{k.prefix}/alive/**")
 
     def fetch_formation(self, stop: threading.Event, timeout_s: float = 60.0) -> bool:
@@ -135,6 +136,11 @@ class Agent:
                 return
             if self.mode == "lockstep":
                 self.refs[m.step] = m
+                if m.step == 0:  # step 0 has begun: every agent is subscribed, est[0] may go out
+                    self._started = True
+                    self._maybe_publish_a(0)
+                    if self.core.group == "B" and self.k == 0:
+                        self._publish_est(self.core.estimate_now(0, m.time_s))
             else:
                 self.ref, self.ref_t = m, ev.t_s
         elif key.startswith(k.prefix + "/est/"):
@@ -148,13 +154,6 @@ class Agent:
                 self.ests.setdefault(m.robot, {})[m.step] = m
             else:
                 self.est[m.robot] = (m, ev.t_s)
-        elif key == k.clock:
-            m = decode_or_count(Clock, ev.payload, self.rejects, key)
-            if m is not None:
-                self.clocks.add(m.step)
-                self._maybe_publish_a(m.step)
-                if self.core.group == "B" and m.step == self.k:
-                    self._publish_est(self.core.estimate_now(m.step, m.time_s))
         elif key == k.formation:
             m = decode_or_count(Formation, ev.payload, self.rejects, key)
             if m is not None:
@@ -167,14 +166,17 @@ class Agent:
 
     def _publish_est(self, est: Estimate | None) -> None:
         if est is not None:
+            self.published_est += 1
             self.bus.put(self.keys.est(self.id), encode(est))
 
-    def _maybe_publish_a(self, step: int) -> None:
-        """Lockstep, group A: est[k] goes out once both sense[k] and clock[k] are in."""
+    def _maybe_publish_a(self, step: int, computing: bool = False) -> None:
+        """Lockstep, group A: est[k] goes out once sense[k] is in and the run has begun
+        (ref[0] seen: the leader only sends it once the world started, with everyone subscribed)."""
         sense = self.senses.get(step)
-        if sense is None or step not in self.clocks:
+        if sense is None or step <= self._a_published or not (computing or self._started):
             return
         if self.core.group == "A":
+            self._a_published = step
             self._publish_est(self.core.group_a_estimate(sense))
 
     def _alive_agent(self, j: int) -> bool:
@@ -197,18 +199,29 @@ class Agent:
                 nbrs[nb.id] = e
         return nbrs
 
+    def _lockstep_missing(self, k: int) -> str:
+        miss = [name for name, have in (("sense", k in self.senses), ("ref", k in self.refs),
+                                        ("formation", self.core.formation is not None), ("ready", self.token is not None))
+                if not have]
+        sense = self.senses.get(k)
+        if sense is not None and self.core.group == "B":
+            miss += [f"est/{nb.id}" for nb in sense.neighbours
+                     if self._alive_agent(nb.id) and k not in self.ests.get(nb.id, {})]
+        return ", ".join(miss) or "nothing"
+
     def run_lockstep(self, stop: threading.Event) -> None:
         waiting_since = time.monotonic()
         while not stop.is_set():
             ev = self.bus.next_event(0.2)
             if ev is None:
                 if time.monotonic() - waiting_since > LOCKSTEP_WAIT_WARN_S and self.token is not None:
-                    log.warning("robot %d: step %d still waiting for inputs", self.id, self.k)
+                    log.warning("robot %d: step %d still waiting for %s", self.id, self.k, self._lockstep_missing(self.k))
                     waiting_since = time.monotonic()
                 continue
             self._handle_events([ev] + self.bus.drain())
             while (nbrs := self._lockstep_ready(self.k)) is not None:
                 k = self.k
+                self._maybe_publish_a(k, computing=True)
                 t0 = time.perf_counter()
                 res = self.core.step(k, self.senses[k].time_s, self.senses[k], self.refs[k], nbrs, self.fleet.dt_s)
                 self.bus.put(self.keys.cmd(self.id), encode(res.command))
@@ -219,10 +232,9 @@ class Agent:
                 self.k = k + 1
                 self.senses.pop(k, None)
                 self.refs.pop(k, None)
-                self.clocks.discard(k)
                 for buf in self.ests.values():
                     buf.pop(k, None)
-                if self.core.group == "B" and self.k in self.clocks:
+                if self.core.group == "B":  # est[k+1]; only est[0] waits for the clock
                     self._publish_est(res.estimate_next)
                 waiting_since = time.monotonic()
             self._maybe_status()
@@ -254,11 +266,24 @@ class Agent:
         return res.command, est
 
     def run_realtime(self, stop: threading.Event) -> None:
+        """Tick at rate_hz, aligned to sensing: a fresh sense/<self> triggers the tick once
+        0.75·dt have passed since the last one; without one the tick comes at 1.25·dt (and the
+        watchdog then decides). A gap over 1.5·dt is a deadline miss."""
         dt = self.fleet.dt_s
-        next_t = time.monotonic()
+        last = time.monotonic() - dt
+        last_sense_t = self.sense_t
         while not stop.is_set():
-            self._handle_events(self.bus.drain())
             now = time.monotonic()
+            ev = self.bus.next_event(max(0.0, min(0.05, last + 1.25 * dt - now)))
+            if ev is not None:
+                self._handle_events([ev] + self.bus.drain())
+            now = time.monotonic()
+            fresh = self.sense_t > last_sense_t
+            if not ((fresh and now >= last + 0.75 * dt) or now >= last + 1.25 * dt):
+                continue
+            if now - last > 1.5 * dt and self.stats.ticks > 0:
+                self.stats.deadline_misses += 1
+            last, last_sense_t = now, self.sense_t
             t0 = time.perf_counter()
             cmd, est = self._realtime_command(now)
             self.bus.put(self.keys.cmd(self.id), encode(cmd))
@@ -273,13 +298,6 @@ class Agent:
             self.rate.tick(now)
             self.k += 1
             self._maybe_status()
-            next_t += dt
-            delay = next_t - time.monotonic()
-            if delay < -0.5 * dt:
-                self.stats.deadline_misses += 1
-                next_t = time.monotonic()  # skip, don't burst to catch up
-            elif delay > 0:
-                stop.wait(delay)
 
     # -------------------------------------------------------------- misc
     def _maybe_status(self) -> None:
@@ -303,7 +321,7 @@ class Agent:
     def summary(self) -> dict:
         return {"role": "agent", "robot": self.id, "group": self.core.group, "ticks": self.stats.ticks,
                 "deadline_misses": self.stats.deadline_misses, "zero_commands": self.stats.zero_commands,
-                "max_tick_ms": 1e3 * self.stats.max_tick_s, "rejected_messages": self.rejects.snapshot()}
+                "max_tick_ms": 1e3 * self.stats.max_tick_s, "published_est": self.published_est, "rejected_messages": self.rejects.snapshot()}
 
     def run(self, stop: threading.Event) -> dict:
         self.declare()

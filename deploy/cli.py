@@ -220,6 +220,12 @@ def run(
                       record_path=record, plots_dir=plots, fleet_endpoint=fleet_endpoint, workdir=workdir,
                       progress=not quiet)
     del f
+    import signal as _signal
+
+    def _term(signum, frame):  # SIGTERM: stop the fleet like Ctrl-C does
+        raise KeyboardInterrupt
+
+    _signal.signal(_signal.SIGTERM, _term)
     try:
         result, _h = run_fleet(fleet, opts)
     except RuntimeError as err:

@@ -84,9 +84,9 @@ class Harness:
 
     # -------------------------------------------------------------- set-up
     def _initial_state(self) -> Path:
-        from sim.initial import draw_initial_state, load_initial_overrides
+        from sim.initial import draw_initial_state, read_initial_json
 
-        overrides = load_initial_overrides(self.opts.initial_path) if self.opts.initial_path else None
+        overrides = read_initial_json(self.opts.initial_path) if self.opts.initial_path else None
         state = draw_initial_state(self.fleet, self.opts.seed, overrides)
         path = self.work / "initial.json"
         path.write_text(state.to_json())
@@ -221,6 +221,17 @@ class Harness:
 
     def _stop_all(self) -> None:
         """SIGTERM every child we started (by PID), wait, SIGKILL what is left."""
+        import psutil
+
+        self.cpu_s = {}
+        for c in self.children:
+            try:
+                t = psutil.Process(c.proc.pid).cpu_times()
+                self.cpu_s[c.name] = round(t.user + t.system, 3)
+            except (psutil.Error, AttributeError):
+                pass
+        t = psutil.Process().cpu_times()
+        self.cpu_s["harness"] = round(t.user + t.system, 3)
         for c in reversed(self.children):
             if c.proc is not None and c.proc.poll() is None:
                 try:
@@ -258,10 +269,13 @@ class Harness:
             "rejected_messages": rejected,
             "exit_codes": {c.name: c.returncode for c in self.children},
             "interrupted": interrupted,
+            "cpu_s": getattr(self, "cpu_s", {}),
             "workdir": str(self.work),
             "fleet_endpoint": self.fleet_ep,
         }
         world = stats.get("world", {})
+        if world.get("run_wall_s"):
+            extra["speed_sim_s_per_wall_s"] = world["sim_time_s"] / world["run_wall_s"]
         if self.opts.mode == "realtime":
             extra["latency_ms"] = world.get("latency_ms")
             extra["deadline_misses"] = {str(c.name.removeprefix("agent")): stats[c.name].get("deadline_misses", 0)

@@ -18,7 +18,13 @@ log = logging.getLogger("fleet")
 
 def session_config(fleet: FleetFile, endpoint: str | None, which: str = "fleet", mode: str = "client",
                    tls: dict | None = None) -> SessionConfig:
+    import os
+
     ep = endpoint or (fleet.network.fleet_endpoint if which == "fleet" else fleet.network.mocap_endpoint)
+    mode = os.environ.get("FLEET_ZENOH_MODE", mode)
+    if mode == "peer":
+        return SessionConfig(mode="peer", connect=(ep,), listen=("tcp/127.0.0.1:0",), multicast=fleet.network.multicast,
+                             tls=tls)
     if mode == "client":
         return client(ep, multicast=fleet.network.multicast, tls=tls)
     return SessionConfig(mode=mode, connect=(ep,), multicast=fleet.network.multicast, tls=tls)

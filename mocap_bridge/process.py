@@ -252,6 +252,9 @@ def _install_signal_handlers(stop: threading.Event) -> dict:
 
     def handler(signum, _frame) -> None:
         log.info("bridge: signal %d, stopping", signum)
+        from shared.proc import arm_shutdown_watchdog
+
+        arm_shutdown_watchdog()
         stop.set()
 
     if threading.current_thread() is not threading.main_thread():

@@ -36,7 +36,7 @@ class Bus(ABC):
     """What a process may do on a network."""
 
     def __init__(self) -> None:
-        self.events: "queue.Queue[Event]" = queue.Queue()
+        self.events: "queue.SimpleQueue[Event]" = queue.SimpleQueue()
 
     @abstractmethod
     def put(self, key: str, payload: bytes) -> None: ...

@@ -17,11 +17,23 @@ def install_stop(stop: threading.Event | None = None) -> threading.Event:
 
     def handler(signum, _frame):
         logging.getLogger("fleet").info("signal %s: stopping", signal.Signals(signum).name)
+        arm_shutdown_watchdog()
         stop.set()
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return stop
+
+
+SHUTDOWN_GRACE_S = 5.0
+
+
+def arm_shutdown_watchdog(grace_s: float = SHUTDOWN_GRACE_S) -> None:
+    """If the process has not exited `grace_s` after a stop signal, dump every thread's
+    stack to stderr (the log) and exit with code 1: a hang is reported, never hidden."""
+    import faulthandler
+
+    faulthandler.dump_traceback_later(grace_s, exit=True)
 
 
 def setup_logging(name: str, level: str | None = None) -> logging.Logger:

@@ -159,7 +159,9 @@ class World:
                 self.cmd_counts[n] += 1
                 got.add(n)
                 if lockstep_step is None and m.sense_time_s is not None and m.robot != LEADER_ID and not m.reason:
-                    self.latencies_ms.append(1e3 * (time.time() - m.sense_time_s))
+                    # receive time of the command (wall clock), not the time of this drain
+                    t_recv_wall = time.time() - (time.monotonic() - ev.t_s)
+                    self.latencies_ms.append(1e3 * (t_recv_wall - m.sense_time_s))
 
     def _expected_tokens(self) -> set[str]:
         k = self.keys
@@ -271,10 +273,12 @@ class World:
         self.bus.token(self.keys.alive("world", 0))
         if not self.wait_ready(stop):
             return False
+        t0 = time.monotonic()
         if self.opts.mode == "lockstep":
             self.run_lockstep(stop)
         else:
             self.run_realtime(stop)
+        self.run_wall_s = time.monotonic() - t0
         return True
 
     def truth_arrays(self) -> tuple[np.ndarray, np.ndarray]:
@@ -283,6 +287,7 @@ class World:
     def summary(self) -> dict:
         lat = np.array(self.latencies_ms)
         out = {"role": "world", "steps": len(self.times), "min_distance_m": self.min_distance,
+               "sim_time_s": self.t, "run_wall_s": getattr(self, "run_wall_s", None),
                "cmd_counts": {str(r): int(c) for r, c in zip(self.ids, self.cmd_counts)},
                "nonfinite_cmds": self.nonfinite_cmds, "rejected_messages": self.rejects.snapshot()}
         if lat.size:
