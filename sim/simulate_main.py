@@ -54,15 +54,12 @@ def run_simulate(fleet: FleetFile, duration_s: float, seed: int = 0, initial_pat
     if summary_path:
         write_summary(summary_path, summary)
     if plots_dir:
-        write_plots_safe(fleet, res, plots_dir, err)
+        from sim.plots import write_plots
+
+        paths = write_plots(fleet, res.times_s, res.poses, plots_dir, estimates=res.estimates)
+        print("plots: " + ", ".join(str(p) for p in paths))
     print_summary(summary)
     if summary_path:
         print(f"summary: {summary_path}")
     return 0
 
-
-def write_plots_safe(fleet: FleetFile, res, plots_dir: Path, err) -> None:
-    from sim.plots import write_plots
-
-    paths = write_plots(fleet, res.times_s, res.poses, plots_dir, estimates=res.estimates)
-    print("plots: " + ", ".join(str(p) for p in paths))
