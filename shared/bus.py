@@ -36,7 +36,9 @@ class Bus(ABC):
     """What a process may do on a network."""
 
     def __init__(self) -> None:
-        self.events: "queue.SimpleQueue[Event]" = queue.SimpleQueue()
+        # queue.Queue, not SimpleQueue: SimpleQueue.get(timeout) was seen to hang when a signal
+        # arrived during the wait (CPython 3.11), which kept a stopped process alive
+        self.events: "queue.Queue[Event]" = queue.Queue()
 
     @abstractmethod
     def put(self, key: str, payload: bytes) -> None: ...
