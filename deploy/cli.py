@@ -252,12 +252,17 @@ def report(
     try:
         result = make_report(recording, plots_dir=plots)
     except (OSError, ValueError) as err:
-        typer.echo(f"{recording}: {err}", err=True)
+        typer.echo(str(err), err=True)
         raise typer.Exit(1)
     if summary:
         summary.write_text(json.dumps(result, indent=2))
     print_summary(result)
 
+
+from deploy import cli_deploy, cli_operator  # noqa: E402  (sub-commands live in their own modules)
+
+cli_operator.register(app)
+cli_deploy.register(app)
 
 if __name__ == "__main__":
     app()
