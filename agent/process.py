@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass, field
 
 from agent.core import AgentCore
+from agent.drivers import make_driver
 from shared.bus import Bus, Event
 from shared.fleetfile import LEADER_ID, FleetFile
 from shared.keys import Keys
@@ -49,6 +50,7 @@ class Agent:
         self.fleet, self.id, self.bus, self.mode = fleet, robot_id, bus, mode
         self.keys = Keys(fleet.name)
         self.core = AgentCore(fleet, robot_id, initial=initial, seed=seed)
+        self.driver = make_driver(fleet, robot_id, bus)
         self.rejects = RejectCounter(f"agent{robot_id}")
         self.stats = AgentStats()
         self.rate = RateMeter()
@@ -164,6 +166,11 @@ class Agent:
                 self.core.estop = m.engaged
                 log.warning("robot %d: estop %s", self.id, "ENGAGED" if m.engaged else "released")
 
+    def _send(self, cmd) -> None:
+        """The command goes on cmd/<self> and to the robot's driver."""
+        self.bus.put(self.keys.cmd(self.id), encode(cmd))
+        self.driver.send(cmd)
+
     def _publish_est(self, est: Estimate | None) -> None:
         if est is not None:
             self.published_est += 1
@@ -224,7 +231,7 @@ class Agent:
                 self._maybe_publish_a(k, computing=True)
                 t0 = time.perf_counter()
                 res = self.core.step(k, self.senses[k].time_s, self.senses[k], self.refs[k], nbrs, self.fleet.dt_s)
-                self.bus.put(self.keys.cmd(self.id), encode(res.command))
+                self._send(res.command)
                 if res.command.reason:
                     self.stats.zero(res.command.reason)
                 self.stats.ticks += 1
@@ -286,7 +293,7 @@ class Agent:
             last, last_sense_t = now, self.sense_t
             t0 = time.perf_counter()
             cmd, est = self._realtime_command(now)
-            self.bus.put(self.keys.cmd(self.id), encode(cmd))
+            self._send(cmd)
             self._publish_est(est)
             if cmd.reason:
                 self.stats.zero(cmd.reason)
@@ -337,4 +344,6 @@ class Agent:
             self.bus.put(self.keys.cmd(self.id), encode(self.core.zero(self.k, time.time(), "agent stopping")))
         except Exception:
             pass
+        finally:
+            self.driver.stop()
         return self.summary()
