@@ -150,17 +150,33 @@ class Harness:
             log.warning("interrupted: stopping the fleet")
         finally:
             self._stop_all()
-            if self.recorder is not None:
-                self.recorder.close()
             fleet_router.close()
             mocap_router.close()
-        return self._summarize(time.monotonic() - t_wall, interrupted)
+        try:
+            summary = self._summarize(time.monotonic() - t_wall, interrupted)
+        finally:
+            if self.recorder is not None:
+                self._close_recording(locals().get("summary"))
+        return summary
+
+    def _truth_dt_s(self) -> float:
+        return self.fleet.dt_s if self.opts.mode == "lockstep" else 1.0 / self.fleet.mocap.frame_rate_hz
+
+    def _close_recording(self, summary: dict | None) -> None:
+        if summary is None:
+            self.recorder.close()
+            return
+        keep = ("mode", "seed", "duration_s", "dt_s", "tolerance_m", "converged", "convergence_time_s",
+                "min_distance_m", "formation", "followers", "final_poses", "wall_time_s")
+        extra = {k: v for k, v in summary.items() if k not in keep}
+        self.recorder.close(wall_time_s=summary["wall_time_s"], duration_s=summary["duration_s"],
+                            min_distance_m=summary["min_distance_m"], extra=extra)
 
     def _start_recording(self, fleet_router, mocap_router) -> None:
         from shared.recording import Recorder
 
-        self.recorder = Recorder(self.opts.record_path, self.fleet, mode=self.opts.mode, seed=self.opts.seed,
-                                 dt_s=self.fleet.dt_s)
+        self.recorder = Recorder(self.opts.record_path, self.fleet_path, mode=self.opts.mode, seed=self.opts.seed,
+                                 dt_s=self._truth_dt_s())
         fleet_router.subscribe(f"{self.keys.prefix}/**")
         mocap_router.subscribe(f"{self.keys.mocap_prefix}/**")
 
@@ -206,8 +222,8 @@ class Harness:
             return
         if ev.kind != "sample":
             return
-        if self.recorder is not None:
-            self.recorder.write(ev.key, ev.payload, time.time_ns())
+        if self.recorder is not None:  # log time: sim time in lockstep (from clock), wall time in realtime
+            self.recorder.write(ev.key, ev.payload, None)
         if ev.key == f"{self.keys.status}/world":
             try:
                 st = json.loads(ev.payload)
@@ -264,7 +280,6 @@ class Harness:
         for st in stats.values():
             for reason, n in st.get("rejected_messages", {}).items():
                 rejected[reason] = rejected.get(reason, 0) + n
-        bridge_status = self.work / "bridge.log"
         extra = {
             "rejected_messages": rejected,
             "exit_codes": {c.name: c.returncode for c in self.children},
@@ -284,10 +299,9 @@ class Harness:
                               for c in self.children if c.name.startswith("agent") and c.name in stats}
         spans = [(f.activation_time_s, f.name, f.version, dict(f.offsets_m))
                  for _, f in sorted(self.formations.items())] or None
-        del bridge_status
         return summarize(self.fleet, times, poses, mode=self.opts.mode, seed=self.opts.seed,
                          duration_s=float(times[-1]) if len(times) else 0.0,
-                         dt_s=self.fleet.dt_s if self.opts.mode == "lockstep" else 1.0 / (self.fleet.mocap.frame_rate_hz),
+                         dt_s=self._truth_dt_s(),
                          wall_time_s=wall_s, formation_spans=spans,
                          min_distance_m=float(truth["min_distance"]), extra=extra)
 
@@ -296,6 +310,7 @@ def run_fleet(fleet_path: Path, opts: RunOptions) -> tuple[dict, Harness]:
     h = Harness(fleet_path, opts)
     summary = h.run()
     if opts.summary_path:
+        Path(opts.summary_path).parent.mkdir(parents=True, exist_ok=True)
         Path(opts.summary_path).write_text(json.dumps(summary, indent=2))
     if opts.plots_dir:
         from sim.plots import write_plots
