@@ -36,6 +36,8 @@ LOCKSTEP_WAIT_WARN_S = 5.0
 class AgentStats:
     ticks: int = 0
     deadline_misses: int = 0
+    active_ticks: int = 0  # ticks that computed the law (not a watchdog/startup zero)
+    active_misses: int = 0
     zero_commands: dict[str, int] = field(default_factory=dict)
     max_tick_s: float = 0.0
 
@@ -288,8 +290,8 @@ class Agent:
             fresh = self.sense_t > last_sense_t
             if not ((fresh and now >= last + 0.75 * dt) or now >= last + 1.25 * dt):
                 continue
-            if now - last > 1.5 * dt and self.stats.ticks > 0:
-                self.stats.deadline_misses += 1
+            missed = now - last > 1.5 * dt and self.stats.ticks > 0
+            self.stats.deadline_misses += missed
             last, last_sense_t = now, self.sense_t
             t0 = time.perf_counter()
             cmd, est = self._realtime_command(now)
@@ -300,6 +302,8 @@ class Agent:
                 self.health = cmd.reason
             else:
                 self.health = "ok"
+                self.stats.active_ticks += 1
+                self.stats.active_misses += missed
             self.stats.ticks += 1
             self.stats.max_tick_s = max(self.stats.max_tick_s, time.perf_counter() - t0)
             self.rate.tick(now)
@@ -327,7 +331,8 @@ class Agent:
 
     def summary(self) -> dict:
         return {"role": "agent", "robot": self.id, "group": self.core.group, "ticks": self.stats.ticks,
-                "deadline_misses": self.stats.deadline_misses, "zero_commands": self.stats.zero_commands,
+                "deadline_misses": self.stats.deadline_misses, "active_ticks": self.stats.active_ticks,
+                "active_misses": self.stats.active_misses, "zero_commands": self.stats.zero_commands,
                 "max_tick_ms": 1e3 * self.stats.max_tick_s, "published_est": self.published_est, "rejected_messages": self.rejects.snapshot()}
 
     def run(self, stop: threading.Event) -> dict:

@@ -293,10 +293,12 @@ class Harness:
             extra["speed_sim_s_per_wall_s"] = world["sim_time_s"] / world["run_wall_s"]
         if self.opts.mode == "realtime":
             extra["latency_ms"] = world.get("latency_ms")
-            extra["deadline_misses"] = {str(c.name.removeprefix("agent")): stats[c.name].get("deadline_misses", 0)
-                                        for c in self.children if c.name.startswith("agent") and c.name in stats}
-            extra["ticks"] = {c.name.removeprefix("agent"): stats[c.name].get("ticks", 0)
-                              for c in self.children if c.name.startswith("agent") and c.name in stats}
+            agents = [c.name for c in self.children if c.name.startswith("agent") and c.name in stats]
+            # misses while the law ran (start-up ticks, before sensing and reference flow, not counted)
+            extra["deadline_misses"] = {a.removeprefix("agent"): stats[a].get("active_misses", 0) for a in agents}
+            extra["ticks"] = {a.removeprefix("agent"): stats[a].get("active_ticks", 0) for a in agents}
+            extra["deadline_misses_all_ticks"] = {a.removeprefix("agent"): stats[a].get("deadline_misses", 0)
+                                                  for a in agents}
         spans = [(f.activation_time_s, f.name, f.version, dict(f.offsets_m))
                  for _, f in sorted(self.formations.items())] or None
         return summarize(self.fleet, times, poses, mode=self.opts.mode, seed=self.opts.seed,

@@ -1,0 +1,39 @@
+"""Lockstep speed: simulated seconds per wall second (after start-up), as separate processes.
+
+    python3 bench/bench_lockstep.py [--duration S] [--big N]
+
+Prints the paper scenario's figure and a 50-follower random tree's. Target ≥ 10×, goal 20×.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+from _common import ROOT, run, tree_fleet_file
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--duration", type=float, default=60.0, help="simulated seconds, paper scenario")
+    ap.add_argument("--big", type=int, default=50, help="followers in the large fleet")
+    ap.add_argument("--big-duration", type=float, default=20.0)
+    args = ap.parse_args()
+    rows = []
+    paper = ROOT / "deploy" / "fleets" / "paper.toml"
+    s = run(paper, mode="lockstep", duration_s=args.duration, seed=1)
+    rows.append(("paper (5 followers)", s))
+    with tempfile.TemporaryDirectory() as d:
+        big = tree_fleet_file(args.big, Path(d))
+        s = run(big, mode="lockstep", duration_s=args.big_duration, seed=1)
+        rows.append((f"random tree ({args.big} followers)", s))
+    print(f"{'fleet':<28} {'sim s':>7} {'run wall s':>10} {'speed':>8} {'total wall s':>12}")
+    for name, s in rows:
+        w = s["_world"]
+        print(f"{name:<28} {w['sim_time_s']:>7.1f} {w['run_wall_s']:>10.2f} {s['speed_sim_s_per_wall_s']:>7.1f}x"
+              f" {s['wall_time_s']:>12.1f}")
+
+
+if __name__ == "__main__":
+    main()
