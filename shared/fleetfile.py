@@ -29,7 +29,8 @@ class FleetFileError(ValueError):
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # allow_inf_nan=False: TOML can write nan/inf; none is a valid weight, limit, timeout or rate
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class LeaderConfig(_Model):
@@ -134,8 +135,10 @@ class Graph(_Model):
     @field_validator("edges", mode="before")
     @classmethod
     def _from_lists(cls, value):
+        if not isinstance(value, (list, tuple)):
+            return value  # not a list: pydantic reports "graph.edges: Input should be a valid list"
         out = []
-        for n, item in enumerate(value or []):
+        for n, item in enumerate(value):
             if isinstance(item, (list, tuple)):
                 if len(item) not in (2, 3):
                     raise ValueError(f"graph.edges[{n}] = {item!r}: expected [from, to] or [from, to, weight]")
@@ -328,4 +331,8 @@ def load_fleet(path: str | Path) -> FleetFile:
         raise FleetFileError(f"{path}: not valid TOML: {err}") from None
     except UnicodeDecodeError as err:
         raise FleetFileError(f"{path}: not valid UTF-8 text: {err}") from None
+    except RecursionError:
+        raise FleetFileError(f"{path}: not valid TOML: arrays or tables nested too deeply") from None
+    except OSError as err:  # a directory, no permission, ...
+        raise FleetFileError(f"{path}: cannot read the fleet file: {err.strerror or err}") from None
     return parse_fleet(data, str(path))
