@@ -30,6 +30,22 @@ def session_config(fleet: FleetFile, endpoint: str | None, which: str = "fleet",
     return SessionConfig(mode=mode, connect=(ep,), multicast=fleet.network.multicast, tls=tls)
 
 
+def _profiled(name: str, fn, *args):
+    """FLEET_PROFILE=DIR: write a cProfile of the process's loop to DIR/<name>.prof (diagnostics)."""
+    import os
+
+    folder = os.environ.get("FLEET_PROFILE")
+    if not folder:
+        return fn(*args)
+    import cProfile
+
+    prof = cProfile.Profile()
+    try:
+        return prof.runcall(fn, *args)
+    finally:
+        prof.dump_stats(str(Path(folder) / f"{name}.prof"))
+
+
 def _initial_entry(path: Path | None, robot: int) -> dict | None:
     if path is None:
         return None
@@ -48,7 +64,7 @@ def run_agent_main(fleet: FleetFile, robot: int, *, mode: str, fleet_endpoint: s
     bus = open_bus(session_config(fleet, fleet_endpoint, mode=zenoh_mode))
     try:
         agent = Agent(fleet, robot, bus, mode=mode, initial=_initial_entry(initial, robot), seed=seed)
-        result = agent.run(stop)
+        result = _profiled(f"agent{robot}", agent.run, stop)
     finally:
         bus.close()
     write_json_atomic(stats, result)

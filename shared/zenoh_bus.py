@@ -88,20 +88,28 @@ class ZenohBus(Bus):
         self._closed = False
 
     # ------------------------------------------------------------------ data
-    def put(self, key: str, payload: bytes) -> None:
+    def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
         pub = self._publishers.get(key)
         if pub is None:
             pub = self._publishers[key] = self.session.declare_publisher(key)
-        pub.put(payload)
+        if attachment is None:
+            pub.put(payload)
+        else:
+            pub.put(payload, attachment=attachment)
 
     def subscribe(self, key_expr: str) -> Handle:
         q = self.events
 
         def on_sample(sample: "zenoh.Sample") -> None:
             if sample.kind == zenoh.SampleKind.PUT:
-                q.put(Event("sample", str(sample.key_expr), sample.payload.to_bytes()))
+                att = sample.attachment
+                q.put(Event("sample", str(sample.key_expr), sample.payload.to_bytes(),
+                            attachment=att.to_bytes() if att is not None else None))
 
         return self._keep(self.session.declare_subscriber(key_expr, on_sample))
+
+    def session_id(self) -> str | None:
+        return str(self.session.zid())
 
     # ------------------------------------------------------------ liveliness
     def token(self, key: str) -> Handle:
