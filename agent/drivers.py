@@ -1,14 +1,62 @@
 """Robot drivers: where an agent's velocity command goes besides cmd/<robot>.
 
 `sim` (default): the command on cmd/<robot> is all there is (the sim world reads it).
-Other drivers (ros2) are selected per robot in the fleet file (`driver = "ros2"`).
+`ros2`: the command also goes to the robot as a ROS 2 `geometry_msgs/msg/Twist` on
+`cmd_vel`, CDR-encoded (rosbags' serializer), over Zenoh, in one of two key formats:
+
+- `rmw_zenoh` (a robot running ROS 2 with RMW_IMPLEMENTATION=rmw_zenoh_cpp):
+  key `<domain>/<namespace>/cmd_vel/geometry_msgs::msg::dds_::Twist_/RIHS01_<hash>`,
+  every sample with rmw_zenoh's 33-byte attachment (int64 sequence number LE, int64 ns
+  since the epoch LE, GID length 16, 16-byte GID). For ROS 2 graph tools
+  (`ros2 node list`, `ros2 topic info`), the driver also holds rmw_zenoh-style liveliness
+  tokens for a node `/<namespace>/fleet_agent_<id>` and its publisher (best effort:
+  the token layout of rmw_zenoh >= 0.2 (Jazzy); the GID is a BLAKE2b hash of the
+  publisher's token, where rmw_zenoh uses XXH3-128, so it is unique but not what
+  rmw_zenoh would have derived).
+- `bridge_ros2dds` (a robot on DDS with zenoh-bridge-ros2dds): key `[namespace/]cmd_vel`,
+  the bare CDR payload.
+
+Timing (a TurtleBot3 keeps its last cmd_vel forever if its source goes quiet): every
+`send` is published at once (rate-limited to the control rate, so a lockstep run faster
+than real time does not flood the robot); a watchdog thread keeps the stream steady at
+the control rate when the agent does not call `send` (it repeats the last command for up
+to `hold_s`, then sends zero); `stop` sends zero several times. Non-finite values never
+go out. Velocity limits are the agent's (it saturates per platform before `send`).
+
+Where the samples go: `[deploy] ros2_endpoint` (or env FLEET_ROS2_ENDPOINT) names the
+robots' ROS 2 Zenoh network (the robot's rmw_zenohd or zenoh-bridge-ros2dds router, as
+seen from the agent's host); the driver then opens its own session there (peer mode,
+so the agent starts even while the robot's router is down). Without it, the samples go
+on the agent's own bus (the fleet network). Domain: `[deploy] ros2_domain_id`, or env
+ROS_DOMAIN_ID.
 """
 
 from __future__ import annotations
 
-from shared.bus import Bus
+import hashlib
+import logging
+import math
+import os
+import secrets
+import struct
+import threading
+import time
+from typing import Callable
+
+from shared.bus import Bus, Handle
 from shared.fleetfile import FleetFile
 from shared.messages import Command
+
+log = logging.getLogger("agent.driver")
+
+TWIST_TYPE = "geometry_msgs/msg/Twist"
+TWIST_DDS_TYPE = "geometry_msgs::msg::dds_::Twist_"
+ROS2_TOPIC = "cmd_vel"
+LIVELINESS_PREFIX = "@ros2_lv"
+# reliable, volatile, keep-last 10 (rmw_zenoh writes only the fields that differ from its defaults)
+PUBLISHER_QOS = "::,10:,:,:,,"
+GID_SIZE = 16
+ZERO_ON_STOP = 5
 
 
 class Driver:
@@ -21,8 +69,266 @@ class Driver:
         """Called when the agent stops: the robot must end up commanded to zero."""
 
 
+# ------------------------------------------------------------------ ROS 2 naming
+
+
+def _strip(name: str | None) -> str:
+    return (name or "").strip("/")
+
+
+def ros2_namespace(fleet: FleetFile, robot_id: int) -> str:
+    """The robot's ROS namespace without slashes ('' = none); default tb3_<id>."""
+    ns = fleet.robot(robot_id).ros_namespace
+    return _strip(f"tb3_{robot_id}" if ns is None else ns)
+
+
+def rmw_zenoh_key(namespace: str, domain_id: int = 0, topic: str = ROS2_TOPIC,
+                  dds_type: str = TWIST_DDS_TYPE, type_hash: str | None = None) -> str:
+    """rmw_zenoh's data key: `<domain>/<fully qualified topic, outer slashes stripped>/<dds type>/<hash>`."""
+    name = "/".join(p for p in (_strip(namespace), _strip(topic)) if p)
+    return f"{domain_id}/{name}/{dds_type}/{type_hash or twist_type_hash()}"
+
+
+def bridge_ros2dds_key(namespace: str, topic: str = ROS2_TOPIC) -> str:
+    """zenoh-bridge-ros2dds's key: the ROS topic name without its leading slash."""
+    return "/".join(p for p in (_strip(namespace), _strip(topic)) if p)
+
+
+def ros2_key(fleet: FleetFile, robot_id: int, domain_id: int = 0) -> str:
+    """The cmd_vel key of a robot, in its fleet file's `ros_key_format`."""
+    ns = ros2_namespace(fleet, robot_id)
+    if fleet.robot(robot_id).ros_key_format == "bridge_ros2dds":
+        return bridge_ros2dds_key(ns)
+    return rmw_zenoh_key(ns, domain_id)
+
+
+def mangle(name: str) -> str:
+    """rmw_zenoh's liveliness mangling: '/' -> '%'; the empty name is '%'."""
+    return name.replace("/", "%") or "%"
+
+
+def rmw_zenoh_node_token(domain_id: int, zid: str, namespace: str, node: str, node_id: int = 0) -> str:
+    ns = mangle("/" + _strip(namespace)) if _strip(namespace) else "%"
+    return f"{LIVELINESS_PREFIX}/{domain_id}/{zid}/{node_id}/{node_id}/NN/%/{ns}/{mangle(node)}"
+
+
+def rmw_zenoh_publisher_token(domain_id: int, zid: str, namespace: str, node: str, topic: str = ROS2_TOPIC,
+                              dds_type: str = TWIST_DDS_TYPE, type_hash: str | None = None,
+                              node_id: int = 0, entity_id: int = 1, qos: str = PUBLISHER_QOS) -> str:
+    ns = mangle("/" + _strip(namespace)) if _strip(namespace) else "%"
+    fq_topic = "/" + "/".join(p for p in (_strip(namespace), _strip(topic)) if p)
+    return (f"{LIVELINESS_PREFIX}/{domain_id}/{zid}/{node_id}/{entity_id}/MP/%/{ns}/{mangle(node)}/"
+            f"{mangle(fq_topic)}/{dds_type}/{type_hash or twist_type_hash()}/{qos}")
+
+
+def rmw_attachment(seq: int, stamp_ns: int, gid: bytes) -> bytes:
+    """rmw_zenoh (>= 0.2.4) attachment: int64 seq LE, int64 source timestamp (ns) LE, then the
+    GID as a Zenoh-serialized sequence (LEB128 length 16, 16 bytes): 33 bytes."""
+    if len(gid) != GID_SIZE:
+        raise ValueError(f"GID must be {GID_SIZE} bytes, got {len(gid)}")
+    return struct.pack("<qqB", seq, stamp_ns, GID_SIZE) + bytes(gid)
+
+
+def parse_rmw_attachment(data: bytes) -> tuple[int, int, bytes]:
+    """(seq, stamp_ns, gid) from a 33-byte rmw_zenoh attachment."""
+    if len(data) != 17 + GID_SIZE or data[16] != GID_SIZE:
+        raise ValueError(f"not an rmw_zenoh attachment: {len(data)} bytes")
+    seq, stamp = struct.unpack_from("<qq", data)
+    return seq, stamp, bytes(data[17:])
+
+
+# --------------------------------------------------------------------- CDR (rosbags)
+
+_TYPESTORE = None
+
+
+def _typestore():
+    global _TYPESTORE
+    if _TYPESTORE is None:
+        try:
+            from rosbags.typesys import Stores, get_typestore
+        except ImportError as err:  # pragma: no cover - environment
+            raise RuntimeError("driver 'ros2' needs rosbags: pip install 'fleet-formation[ros2]'") from err
+        _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+    return _TYPESTORE
+
+
+def twist_type_hash() -> str:
+    """RIHS01 hash of geometry_msgs/msg/Twist (computed by rosbags from the type definition)."""
+    return _typestore().hash_rihs01(TWIST_TYPE)
+
+
+def encode_twist(v_mps: float, omega_radps: float) -> bytes:
+    """A Twist (linear.x = v, angular.z = omega, the rest 0) in CDR, little endian (52 bytes)."""
+    ts = _typestore()
+    Twist, Vector3 = ts.types[TWIST_TYPE], ts.types["geometry_msgs/msg/Vector3"]
+    msg = Twist(linear=Vector3(x=float(v_mps), y=0.0, z=0.0), angular=Vector3(x=0.0, y=0.0, z=float(omega_radps)))
+    return bytes(ts.serialize_cdr(msg, TWIST_TYPE))
+
+
+# --------------------------------------------------------------------- the driver
+
+
+class Ros2Driver(Driver):
+    """geometry_msgs/Twist on the robot's cmd_vel over Zenoh (see the module docstring)."""
+
+    def __init__(self, bus: Bus, key: str, *, rate_hz: float, key_format: str = "rmw_zenoh",
+                 tokens: list[str] | None = None, gid: bytes | None = None, hold_s: float | None = None,
+                 own_bus: bool = False, clock: Callable[[], float] = time.monotonic,
+                 wall_ns: Callable[[], int] = time.time_ns, watchdog: bool = True):
+        self.bus, self.key, self.key_format = bus, key, key_format
+        self.dt = 1.0 / rate_hz
+        self.hold_s = hold_s if hold_s is not None else max(3 * self.dt, 0.1)
+        self.own_bus = own_bus
+        self.clock, self.wall_ns = clock, wall_ns
+        self.gid = gid or secrets.token_bytes(GID_SIZE)
+        self.seq = 0
+        self.published = 0
+        self.watchdog_sends = 0
+        self.zero_payload = encode_twist(0.0, 0.0)
+        self._lock = threading.Lock()
+        self._last_pub = -1e9
+        self._last_cmd: tuple[float, float] = (0.0, 0.0)
+        self._last_cmd_t = -1e9
+        self._pending: tuple[float, float] | None = None
+        self._quiet = False  # the last sample went out from the watchdog (the agent is not sending)
+        self._stopped = threading.Event()
+        self._tokens: list[Handle] = []
+        for t in tokens or []:
+            try:
+                self._tokens.append(bus.token(t))
+            except Exception as err:  # graph visibility is best effort
+                log.warning("ros2 driver: liveliness token %s not declared: %s", t, err)
+        self._thread = None
+        if watchdog:
+            self._thread = threading.Thread(target=self._watch, name="ros2-driver", daemon=True)
+            self._thread.start()
+
+    # ------------------------------------------------------------------ wire
+    def _publish(self, v: float, w: float) -> None:
+        """Caller holds the lock."""
+        payload = self.zero_payload if v == 0.0 and w == 0.0 else encode_twist(v, w)
+        att = None
+        if self.key_format == "rmw_zenoh":
+            self.seq += 1
+            att = rmw_attachment(self.seq, self.wall_ns(), self.gid)
+        try:
+            self.bus.put(self.key, payload, attachment=att) if att is not None else self.bus.put(self.key, payload)
+            self.published += 1
+        except Exception as err:  # a closed session must not kill the control loop
+            log.debug("ros2 driver: put failed: %s", err)
+        self._last_pub = self.clock()
+
+    # ------------------------------------------------------------------ API
+    def send(self, cmd: Command) -> None:
+        v, w = float(cmd.v_mps), float(cmd.omega_radps)
+        if not (math.isfinite(v) and math.isfinite(w)):
+            v = w = 0.0
+        with self._lock:
+            if self._stopped.is_set():
+                return
+            now = self.clock()
+            self._last_cmd, self._last_cmd_t = (v, w), now
+            self._quiet = False
+            if now - self._last_pub >= 0.5 * self.dt:
+                self._pending = None
+                self._publish(v, w)
+            else:  # faster than the control rate (lockstep): the watchdog sends the latest
+                self._pending = (v, w)
+
+    def tick(self) -> float:
+        """One watchdog step; returns the seconds until the next one is due (the thread sleeps
+        that long, at most dt/2; tests may call it directly with their own clock)."""
+        with self._lock:
+            if self._stopped.is_set():
+                return self.dt / 2
+            now = self.clock()
+            since = now - self._last_pub
+            if self._pending is not None and since >= 0.5 * self.dt:
+                v, w = self._pending
+                self._pending = None
+                self._publish(v, w)
+            elif since >= (1.0 if self._quiet else 1.5) * self.dt:
+                # the agent is quiet: keep the stream at the control rate
+                v, w = self._last_cmd if now - self._last_cmd_t <= self.hold_s else (0.0, 0.0)
+                self.watchdog_sends += 1
+                self._publish(v, w)
+                self._quiet = True
+            due = self._last_pub + (1.0 if self._quiet else 1.5) * self.dt
+            if self._pending is not None:
+                due = min(due, self._last_pub + 0.5 * self.dt)
+            return min(self.dt / 2, max(0.001, due - self.clock()))
+
+    def _watch(self) -> None:
+        wait = self.dt / 2
+        while not self._stopped.wait(wait):
+            wait = self.tick()
+
+    def stop(self) -> None:
+        """Zero, ZERO_ON_STOP times (dt apart, at most 20 ms), then tokens and own session go."""
+        with self._lock:
+            if self._stopped.is_set():
+                return
+            self._stopped.set()
+        if self._thread is not None:
+            self._thread.join(1.0)
+        with self._lock:
+            for n in range(ZERO_ON_STOP):
+                self._publish(0.0, 0.0)
+                if n < ZERO_ON_STOP - 1:
+                    time.sleep(min(self.dt, 0.02))
+        for t in reversed(self._tokens):
+            try:
+                t.undeclare()
+            except Exception:
+                pass
+        self._tokens.clear()
+        if self.own_bus:
+            try:
+                self.bus.close()
+            except Exception as err:
+                log.debug("ros2 driver: close: %s", err)
+        log.info("ros2 driver %s: stopped after %d samples (%d by the watchdog)", self.key, self.published,
+                 self.watchdog_sends)
+
+
+def _ros2_settings(fleet: FleetFile) -> tuple[str | None, int]:
+    dep = getattr(fleet, "deploy", None)
+    endpoint = os.environ.get("FLEET_ROS2_ENDPOINT") or getattr(dep, "ros2_endpoint", None)
+    domain = os.environ.get("ROS_DOMAIN_ID")
+    domain_id = int(domain) if domain not in (None, "") else int(getattr(dep, "ros2_domain_id", 0) or 0)
+    return endpoint, domain_id
+
+
+def make_ros2_driver(fleet: FleetFile, robot_id: int, bus: Bus, *, watchdog: bool = True) -> Ros2Driver:
+    robot = fleet.robot(robot_id)
+    endpoint, domain_id = _ros2_settings(fleet)
+    own = False
+    if endpoint:
+        from shared.zenoh_bus import SessionConfig, open_bus
+
+        bus = open_bus(SessionConfig(mode="peer", connect=(endpoint,), multicast=False))
+        own = True
+    ns = ros2_namespace(fleet, robot_id)
+    key = ros2_key(fleet, robot_id, domain_id)
+    tokens: list[str] = []
+    gid = None
+    if robot.ros_key_format == "rmw_zenoh":
+        zid = bus.session_id() or secrets.token_hex(16)
+        node = f"fleet_agent_{robot_id}"
+        pub_token = rmw_zenoh_publisher_token(domain_id, zid, ns, node)
+        tokens = [rmw_zenoh_node_token(domain_id, zid, ns, node), pub_token]
+        gid = hashlib.blake2b(pub_token.encode(), digest_size=GID_SIZE).digest()
+    log.info("robot %d: ros2 driver on %s (%s%s)", robot_id, key, robot.ros_key_format,
+             f", via {endpoint}" if endpoint else ", on the fleet network")
+    return Ros2Driver(bus, key, rate_hz=fleet.rate_hz, key_format=robot.ros_key_format, tokens=tokens, gid=gid,
+                      own_bus=own, watchdog=watchdog)
+
+
 def make_driver(fleet: FleetFile, robot_id: int, bus: Bus) -> Driver:
     robot = fleet.robot(robot_id)
     if robot.driver == "sim":
         return Driver()
+    if robot.driver == "ros2":
+        return make_ros2_driver(fleet, robot_id, bus)
     raise ValueError(f"robots[id={robot_id}].driver = {robot.driver!r}: not available yet")

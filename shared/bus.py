@@ -25,6 +25,7 @@ class Event:
     t_s: float = field(default_factory=time.monotonic)  # receive time, monotonic clock
     reply: Callable[[str, bytes], None] | None = None  # queries only: reply(key, payload)
     done: Callable[[], None] | None = None  # queries only: finish (sends the final reply)
+    attachment: bytes | None = None  # samples only: the sender's attachment, if any
 
 
 class Handle(ABC):
@@ -41,7 +42,9 @@ class Bus(ABC):
         self.events: "queue.Queue[Event]" = queue.Queue()
 
     @abstractmethod
-    def put(self, key: str, payload: bytes) -> None: ...
+    def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
+        """Publish payload on key; `attachment` (optional metadata bytes, e.g. rmw_zenoh's
+        sequence number / timestamp / GID) travels beside the payload, not inside it."""
 
     @abstractmethod
     def subscribe(self, key_expr: str) -> Handle:
@@ -71,6 +74,10 @@ class Bus(ABC):
 
     def __exit__(self, *exc):
         self.close()
+
+    def session_id(self) -> str | None:
+        """The network's id of this session (Zenoh: the zid, hex), or None if it has none."""
+        return None
 
     # helpers shared by every implementation -----------------------------------
     def drain(self, max_events: int = 100_000) -> list[Event]:
@@ -121,6 +128,7 @@ class MemoryNetwork:
         self.watchers: list[tuple[str, "MemoryBus"]] = []
         self.queryables: list[tuple[str, "MemoryBus"]] = []
         self.log: list[tuple[str, bytes]] = []  # everything put, for tests
+        self.attachments: list[tuple[str, bytes]] = []  # (key, attachment) of puts that had one
 
     def bus(self) -> "MemoryBus":
         return MemoryBus(self)
@@ -144,13 +152,16 @@ class MemoryBus(Bus):
         self._handles: list[Handle] = []
         self.closed = False
 
-    def put(self, key: str, payload: bytes) -> None:
+    def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
         net = self.net
+        att = bytes(attachment) if attachment is not None else None
         with net._lock:
             net.log.append((key, bytes(payload)))
+            if att is not None:
+                net.attachments.append((key, att))
             targets = [b for e, b in net.subs if key_matches(e, key)]
         for b in targets:
-            b.events.put(Event("sample", key, bytes(payload)))
+            b.events.put(Event("sample", key, bytes(payload), attachment=att))
 
     def _register(self, lst, item) -> Handle:
         with self.net._lock:

@@ -179,6 +179,32 @@ class Mocap(_Model):
     frame_rate_hz: float = Field(100.0, gt=0)
 
 
+class Deploy(_Model):
+    """`fleet deploy`: where the non-robot processes run and how hosts are reached.
+    Every default keeps a fleet on one machine (localhost)."""
+
+    leader_host: str = Field("localhost", description="host of the leader (and, by default, the fleet router)")
+    bridge_host: str = Field("localhost", description="host of the mocap bridge (and, by default, the mocap router)")
+    world_host: str | None = Field(None, description="host of the sim world (--with-world); default bridge_host")
+    fleet_router_host: str | None = Field(
+        None, description="host of the router listening at network.fleet_endpoint; default leader_host")
+    mocap_router_host: str | None = Field(
+        None, description="host of the router listening at network.mocap_endpoint; default bridge_host")
+    mocap_system: str | None = Field(
+        None, description="live mocap for the bridge (vicon, optitrack, qualisys, vrpn); default: frames from the "
+                          "mocap network (the sim world)")
+    mocap_host: str = Field("localhost", description="address of the live mocap system, as seen from bridge_host")
+    ssh_user: str | None = Field(None, description="remote target: ssh user (default: ssh's own default)")
+    python: str = Field("python3", description="remote target: interpreter with this package installed")
+    remote_dir: str = Field("fleet", description="remote target: files go to <remote_dir>/<fleet name>/ "
+                                                 "(relative to the remote home, or absolute)")
+    systemd: Literal["user", "system"] = Field("user", description="remote target: systemd user or system units")
+    ros2_endpoint: str | None = Field(
+        None, description="ros2 driver: Zenoh endpoint of the robots' ROS 2 network (rmw_zenohd or "
+                          "zenoh-bridge-ros2dds) as seen from each agent's host; default: the fleet network")
+    ros2_domain_id: int = Field(0, ge=0, le=232, description="ros2 driver: ROS_DOMAIN_ID (rmw_zenoh key prefix)")
+
+
 class FleetFile(_Model):
     name: str = Field(pattern=r"^[A-Za-z0-9_\-]+$", description="fleet name; goes into every key expression")
     rate_hz: float = Field(50.0, gt=0, le=1000, description="control rate, Hz")
@@ -191,6 +217,7 @@ class FleetFile(_Model):
     safety: Safety = Safety()
     network: Network = Network()
     mocap: Mocap = Mocap()
+    deploy: Deploy = Deploy()
 
     @model_validator(mode="after")
     def _consistent(self) -> "FleetFile":
