@@ -332,11 +332,17 @@ def formation_problems(offsets: dict[int, Offset], follower_ids, d_s: float) -> 
     return "; ".join(problems) or None
 
 
+def _loc_part(part) -> str:
+    """A key of an error location; quoted when empty or holding spaces / control characters."""
+    text = str(part)
+    return text if text and text.isprintable() and not any(c.isspace() for c in text) else repr(text)
+
+
 def _format_validation_error(err: ValidationError) -> str:
     lines = []
     for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"] if p != "__root__")
-        msg = e["msg"].removeprefix("Value error, ")
+        loc = ".".join(_loc_part(p) for p in e["loc"] if p != "__root__")
+        msg = e["msg"].removeprefix("Value error, ").replace("\n", "\\n")  # one line per error
         lines.append(f"{loc}: {msg}" if loc else msg)
     return "\n".join(lines)
 
