@@ -15,6 +15,8 @@ from agent import laws
 from shared.fleetfile import LEADER_ID, FleetFile
 from shared.messages import Command, Estimate, Formation, Ref, Sense
 
+KEEP_FORMATIONS = 8  # formation versions remembered for translating neighbours' estimates
+
 
 @dataclass
 class Observer:
@@ -45,7 +47,9 @@ class AgentCore:
     obs: Observer = field(default_factory=Observer)
     formation: Formation | None = None
     pending: list[Formation] = field(default_factory=list)
+    formations: dict[int, Formation] = field(default_factory=dict)  # every version offered (the last few)
     estop: bool = False
+    _stepped: bool = False  # a step has run: the active formation is committed
 
     def __post_init__(self) -> None:
         self.v_max, self.w_max = self.fleet.robot(self.robot_id).limits
@@ -57,17 +61,32 @@ class AgentCore:
         return dict(self.formation.offsets_m) if self.formation else {}
 
     def offer_formation(self, f: Formation) -> None:
-        """A formation announced by the leader: becomes active at its activation step."""
+        """A formation announced by the leader: becomes active at its activation step.
+
+        Order-independent: before the first step the lowest version offered is the active one
+        (a late joiner may hear of a pending formation before the current one); afterwards
+        older versions are ignored. Every version seen is kept (a few) so that a neighbour's
+        estimate carrying another version can be translated (see `_translate`)."""
+        if f.version in self.formations:
+            return
+        if self.formation is not None and self._stepped and f.version <= self.formation.version:
+            return
+        self.formations[f.version] = f
+        for v in sorted(self.formations)[:-KEEP_FORMATIONS]:
+            del self.formations[v]
         if self.formation is None:
             self.formation = f
             return
-        if f.version <= self.formation.version or any(p.version == f.version for p in self.pending):
-            return
-        self.pending.append(f)
-        self.pending.sort(key=lambda p: p.activation_step)
+        if f.version < self.formation.version:  # not stepped yet: the older one is the one in force
+            self.pending.append(self.formation)
+            self.formation = f
+        else:
+            self.pending.append(f)
+        self.pending.sort(key=lambda p: p.version)
 
     def maybe_switch(self, step: int, s: float, c: float) -> bool:
         """Switch to a pending formation whose activation step has come; shift the estimate."""
+        self._stepped = True
         switched = False
         while self.pending and self.pending[0].activation_step <= step:
             new = self.pending.pop(0)
@@ -83,6 +102,17 @@ class AgentCore:
             self.formation = new
             switched = True
         return switched
+
+    def _translate(self, e: Estimate, robot: int) -> tuple[float, float]:
+        """A neighbour's (ê^x, ê^y) in this robot's formation version: e_j contains d_j0, so an
+        estimate made under another version differs by exactly d_j0,mine - d_j0,theirs (at the
+        switch step a neighbour's est[K] was still made under the old version)."""
+        if self.formation is None or e.formation_version == self.formation.version:
+            return e.ex_hat_m, e.ey_hat_m
+        theirs = self.formations.get(e.formation_version)
+        if theirs is None or robot not in theirs.offsets_m or robot not in self.formation.offsets_m:
+            return e.ex_hat_m, e.ey_hat_m  # a version this robot has not heard of: use as is
+        return laws.shift_estimate(e.ex_hat_m, e.ey_hat_m, theirs.offsets_m[robot], self.formation.offsets_m[robot])
 
     # -------------------------------------------------------------- group A
     def group_a_estimate(self, sense: Sense) -> Estimate | None:
@@ -144,6 +174,10 @@ class AgentCore:
         v_r, w_r, dv_r = ref.v_r_mps, ref.omega_r_radps, ref.dv_r_mps2
         self._last_a_vr = g.a * v_r
         self.maybe_switch(ref.step, s, c)
+        if self.formation.activation_step > ref.step:
+            # only a future formation is known (the current one was missed): never act on it early
+            return StepResult(self.zero(step, time_s, "formation not active yet", sense.time_s),
+                              self.estimate_now(step + 1, time_s + dt), self.group)
         d = self.formation.offsets_m
         d_i = d[self.robot_id]
         used: tuple[int, ...] = ()
@@ -180,8 +214,9 @@ class AgentCore:
                 if e is None or nb.id not in d:
                     continue
                 d_j = d[nb.id]
-                tx, ty, ts, tc = laws.consensus_terms(nb.weight, o.ex_hat, o.ey_hat, o.s_hat, o.c_hat, e.ex_hat_m,
-                                                      e.ey_hat_m, e.s_hat, e.c_hat, nb.dx_m, nb.dy_m,
+                ex_j, ey_j = self._translate(e, nb.id)
+                tx, ty, ts, tc = laws.consensus_terms(nb.weight, o.ex_hat, o.ey_hat, o.s_hat, o.c_hat, ex_j,
+                                                      ey_j, e.s_hat, e.c_hat, nb.dx_m, nb.dy_m,
                                                       d_i[0] - d_j[0], d_i[1] - d_j[1])
                 sx += tx; sy += ty; ss += ts; sc += tc
                 usedl.append(nb.id)

@@ -1,11 +1,147 @@
-"""Operator commands: `fleet formation set|show`, `fleet status`, `fleet estop`, `fleet resume`."""
+"""Operator commands: `fleet formation set|show`, `fleet status`, `fleet estop`, `fleet resume`.
+
+They only parse and call deploy.operator. Exit codes: 0 done; 1 refused by the leader (or an
+estop not confirmed by every agent that is up); 2 bad input; 3 fleet network or leader
+unreachable (or nobody up).
+"""
 
 from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
 
 import typer
 
 formation_app = typer.Typer(no_args_is_help=True, help="Show or change the formation live.")
 
+FleetOpt = typer.Option(..., "--fleet", help="fleet file (TOML)")
+EndpointOpt = typer.Option(None, "--endpoint", help="fleet network endpoint (default: the fleet file's "
+                                                    "network.fleet_endpoint)")
+TimeoutOpt = typer.Option(3.0, "--timeout", help="seconds to wait for answers")
+
+
+def _fleet(path: Path):
+    from shared.fleetfile import FleetFileError, load_fleet
+
+    try:
+        return load_fleet(path)
+    except FleetFileError as err:
+        raise typer.BadParameter(str(err), param_hint="--fleet")
+
+
+def _fail(err: Exception, code: int) -> None:
+    typer.echo(str(err), err=True)
+    raise typer.Exit(code)
+
+
+@formation_app.command("set")
+def formation_set(
+    target: str = typer.Argument(..., metavar="NAME|FILE",
+                                 help="a shape of the fleet file, a built-in shape (line, wedge, column, grid, "
+                                      "circle), or a JSON file {\"offsets\": {\"<robot>\": [dx, dy]}}"),
+    fleet: Path = FleetOpt,
+    endpoint: Optional[str] = EndpointOpt,
+    spacing: Optional[float] = typer.Option(None, "--spacing", help="spacing of a built-in shape, m "
+                                                                    "(default 2 d_s)"),
+    timeout: float = TimeoutOpt,
+) -> None:
+    """Ask the leader to switch the formation; prints its answer (refused: the reason, exit 1)."""
+    from deploy import operator as op
+    from shared.keys import Keys
+
+    f = _fleet(fleet)
+    try:
+        request = op.formation_request(target, spacing)
+    except op.OperatorInputError as err:
+        raise typer.BadParameter(str(err), param_hint=err.param_hint)
+    try:
+        with op.fleet_session(f, endpoint) as bus:
+            reply = op.set_formation(bus, Keys(f.name), request, timeout)
+    except op.FleetUnreachable as err:
+        _fail(err, op.EXIT_UNREACHABLE)
+    if not reply.accepted:
+        _fail(RuntimeError(f"refused: {reply.reason}"), op.EXIT_NOT_DONE)
+    typer.echo("\n".join(op.describe_formation(reply.formation, "accepted")))
+
+
+@formation_app.command("show")
+def formation_show(fleet: Path = FleetOpt, endpoint: Optional[str] = EndpointOpt, timeout: float = TimeoutOpt) -> None:
+    """Print the leader's current formation, and a pending one."""
+    from deploy import operator as op
+    from shared.keys import Keys
+
+    f = _fleet(fleet)
+    try:
+        with op.fleet_session(f, endpoint) as bus:
+            current, pending = op.show_formation(bus, Keys(f.name), timeout)
+    except op.FleetUnreachable as err:
+        _fail(err, op.EXIT_UNREACHABLE)
+    lines = op.describe_formation(current, "current")
+    lines += op.describe_formation(pending, "pending") if pending else ["pending: none"]
+    typer.echo("\n".join(lines))
+
+
+def status(
+    fleet: Path = FleetOpt,
+    endpoint: Optional[str] = EndpointOpt,
+    watch: bool = typer.Option(False, "--watch", help="refresh until Ctrl-C"),
+    listen: float = typer.Option(1.5, "--listen", help="one-shot: seconds to listen before printing"),
+    refresh: float = typer.Option(1.0, "--refresh", help="--watch: seconds between refreshes"),
+) -> None:
+    """Who is up (liveliness), role, group, rate, data age, formation version, estop and health."""
+    from rich.console import Console
+
+    from deploy import operator as op
+
+    f = _fleet(fleet)
+    if listen <= 0 or refresh <= 0:
+        raise typer.BadParameter("must be > 0", param_hint="--listen/--refresh")
+    console = Console()
+    if not console.is_terminal:  # piped or captured: do not squeeze the table into 80 columns
+        console = Console(width=140)
+    try:
+        with op.fleet_session(f, endpoint) as bus:
+            if watch:
+                op.watch_status(bus, f, console, refresh)
+                return
+            view = op.collect_status(bus, f, listen)
+    except op.FleetUnreachable as err:
+        _fail(err, op.EXIT_UNREACHABLE)
+    console.print(op.status_table(view))
+    if not view.alive:
+        raise typer.Exit(op.EXIT_UNREACHABLE)
+
+
+def _estop(fleet: Path, endpoint: Optional[str], engaged: bool, timeout: float) -> None:
+    from deploy import operator as op
+
+    f = _fleet(fleet)
+    try:
+        with op.fleet_session(f, endpoint) as bus:
+            rep = op.estop(bus, f, engaged, timeout)
+    except op.FleetUnreachable as err:
+        _fail(err, op.EXIT_UNREACHABLE)
+    typer.echo("\n".join(op.describe_estop(f, rep)), err=not rep.ok)
+    if not rep.up:
+        raise typer.Exit(op.EXIT_UNREACHABLE)
+    if not rep.ok:
+        raise typer.Exit(op.EXIT_NOT_DONE)
+
+
+def estop(fleet: Path = FleetOpt, endpoint: Optional[str] = EndpointOpt,
+          timeout: float = typer.Option(2.0, "--timeout", help="seconds to wait for confirmations")) -> None:
+    """Emergency stop: every robot commands zero until `fleet resume` (verified with the leader and agents)."""
+    _estop(fleet, endpoint, True, timeout)
+
+
+def resume(fleet: Path = FleetOpt, endpoint: Optional[str] = EndpointOpt,
+           timeout: float = typer.Option(2.0, "--timeout", help="seconds to wait for confirmations")) -> None:
+    """Release the emergency stop."""
+    _estop(fleet, endpoint, False, timeout)
+
 
 def register(app: typer.Typer) -> None:
     app.add_typer(formation_app, name="formation")
+    app.command("status")(status)
+    app.command("estop")(estop)
+    app.command("resume")(resume)

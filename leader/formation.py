@@ -47,6 +47,9 @@ def builtin_shape(name: str, follower_ids: list[int], spacing_m: float) -> dict[
 
 def resolve_request(fleet: FleetFile, name: str | None, offsets: dict | None, spacing_m: float | None):
     """(name, offsets) for a request, or raise ValueError with the reason it is refused."""
+    if spacing_m is not None and (offsets is not None or (name in fleet.formations.shapes)):
+        what = "explicit offsets" if offsets is not None else f"{name!r}, a shape of the fleet file"
+        raise ValueError(f"a spacing applies to built-in shapes only ({', '.join(BUILTIN_SHAPES)}), not to {what}")
     if offsets is not None:
         try:
             offs = {int(k): (float(v[0]), float(v[1])) for k, v in offsets.items()}

@@ -3,11 +3,18 @@
 It never publishes its pose; it does not even know it. It drives its own robot with
 cmd/0 = (v_r, ω_r). Formation requests arrive on a queryable; an accepted one is
 announced with a new version and a future activation step so that every agent
-switches at the same step.
+switches at the same step. While one is pending it is re-announced often, and at once
+when an agent comes up (a late joiner hears of it before it activates).
+
+It also latches the emergency stop: `estop/state` answers the current state, every change
+is echoed on `estop`, and while engaged the leader repeats it, so a process that missed
+the CLI's puts still stops. While engaged the reference is zero (the leader stands still,
+so the followers' observers keep modelling it correctly) and cmd/0 is zero.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
@@ -17,6 +24,7 @@ from shared.bus import Bus, Event
 from shared.fleetfile import LEADER_ID, FleetFile
 from shared.keys import Keys
 from shared.messages import Clock, Command, Estop, Formation, FormationReply, FormationRequest, Ref, encode
+from shared.proc import RateMeter
 from shared.rejects import RejectCounter, decode_or_count
 from sim.trajectory import reference
 
@@ -24,6 +32,14 @@ log = logging.getLogger("leader")
 
 ACTIVATION_LEAD_S = 1.0  # an accepted formation activates this far in the future
 ANNOUNCE_PERIOD_S = 1.0
+PENDING_ANNOUNCE_PERIOD_S = 0.2  # while a formation is pending
+ESTOP_REPEAT_S = 0.5  # while engaged, the latched estop is repeated on `estop`
+STATUS_PERIOD_S = 0.5
+
+
+def estop_state_key(keys: Keys) -> str:
+    """Queryable of the leader: the latched estop state (an Estop message)."""
+    return f"{keys.estop}/state"
 
 
 class Leader:
@@ -39,13 +55,18 @@ class Leader:
         self.k = 0
         self.ticks = 0
         self._last_announce = -1e9
+        self._last_estop_repeat = -1e9
+        self._last_status = -1e9
+        self.rate = RateMeter()
         self.t0_wall = time.monotonic()
 
     def declare(self) -> None:
         k, b = self.keys, self.bus
         b.serve(k.formation_current)
         b.serve(k.formation_set)
+        b.serve(estop_state_key(k))
         b.subscribe(k.estop)
+        b.watch_alive(k.alive("agent", "*"))
         if self.mode == "lockstep":
             b.subscribe(k.clock)
         b.token(k.alive("leader", LEADER_ID))
@@ -79,9 +100,14 @@ class Leader:
         if ev.kind == "query":
             try:
                 if ev.key == k.formation_current or ev.key.endswith("/formation/current"):
-                    for f in (self.formation, self.pending):
+                    # the pending one first, the current one last: a querier whose replies are
+                    # consolidated by key (Zenoh's default keeps the last) still gets the current one,
+                    # and hears of the pending one from the announcements
+                    for f in (self.pending, self.formation):
                         if f is not None:
                             ev.reply(k.formation_current, encode(f))
+                elif ev.key == estop_state_key(k):
+                    ev.reply(estop_state_key(k), encode(Estop(engaged=self.estop, source="leader")))
                 elif ev.key == k.formation_set or ev.key.endswith("/formation/set"):
                     req = decode_or_count(FormationRequest, ev.payload, self.rejects, ev.key)
                     reply = (FormationReply(accepted=False, reason="malformed request") if req is None
@@ -93,26 +119,54 @@ class Leader:
             m = decode_or_count(Estop, ev.payload, self.rejects, ev.key)
             if m is not None and m.engaged != self.estop:
                 self.estop = m.engaged
-                log.warning("estop %s", "ENGAGED" if m.engaged else "released")
+                log.warning("estop %s (from %s)", "ENGAGED" if m.engaged else "released", m.source)
+                self._echo_estop()
+        elif ev.kind == "alive" and self.pending is not None:
+            self._announce(self.pending)  # a (late) agent is up: make sure it knows what is coming
         elif ev.kind == "sample" and ev.key == k.clock:
             m = decode_or_count(Clock, ev.payload, self.rejects, ev.key)
             if m is not None and m.step >= self.k:
                 self.k = m.step
                 self._tick(m.step, m.time_s)
 
+    def _echo_estop(self) -> None:
+        """The latched estop on `estop` (source "leader"): at every change, and repeated while engaged."""
+        self._last_estop_repeat = time.monotonic()
+        self.bus.put(self.keys.estop, encode(Estop(engaged=self.estop, source="leader")))
+
+    def _periodic(self) -> None:
+        now = time.monotonic()
+        period = ANNOUNCE_PERIOD_S if self.pending is None else PENDING_ANNOUNCE_PERIOD_S
+        if now - self._last_announce > period:
+            self._last_announce = now
+            self._announce(self.pending or self.formation)
+        if self.estop and now - self._last_estop_repeat > ESTOP_REPEAT_S:
+            self._echo_estop()
+        if now - self._last_status > STATUS_PERIOD_S:
+            self._last_status = now
+            p = self.pending
+            status = {"role": "leader", "id": LEADER_ID, "mode": self.mode, "step": self.k,
+                      "rate_hz": round(self.rate.hz, 2), "formation": self.formation.name,
+                      "formation_version": self.formation.version,
+                      "pending": None if p is None else {"name": p.name, "version": p.version,
+                                                         "activation_step": p.activation_step},
+                      "estop": self.estop, "health": "estop" if self.estop else "ok",
+                      "rejected": self.rejects.snapshot()}
+            self.bus.put(f"{self.keys.status}/leader", json.dumps(status).encode())
+
     # ----------------------------------------------------------------- tick
     def _tick(self, step: int, t_s: float) -> None:
         self._activate_due()
         v_r, w_r, dv_r = reference(self.fleet.leader, t_s)
+        if self.estop:  # the leader stands still: so does its reference
+            v_r, w_r, dv_r = 0.0, 0.0, 0.0
         self.bus.put(self.keys.ref, encode(Ref(step=step, time_s=t_s, v_r_mps=v_r, omega_r_radps=w_r, dv_r_mps2=dv_r)))
         v, w, reason = (0.0, 0.0, "estop") if self.estop else (v_r, w_r, "")
         self.bus.put(self.keys.cmd(LEADER_ID), encode(Command(robot=LEADER_ID, step=step, time_s=t_s, v_mps=v,
                                                               omega_radps=w, reason=reason)))
         self.ticks += 1
-        now = time.monotonic()
-        if now - self._last_announce > ANNOUNCE_PERIOD_S:
-            self._last_announce = now
-            self._announce(self.pending or self.formation)
+        self.rate.tick()
+        self._periodic()
 
     def run(self, stop: threading.Event) -> dict:
         self.declare()
@@ -123,6 +177,7 @@ class Leader:
                 if ev is not None:
                     for e in [ev] + self.bus.drain():
                         self._handle(e)
+                self._periodic()
         else:
             start = time.monotonic()
             next_t = start

@@ -49,6 +49,10 @@ class SimOptions:
     record_every: int | None = None  # store every n-th tick (None: every tick within RECORD_BUDGET)
     record_estimates: bool = True
     tolerance_m: float = TOLERANCE_M
+    # live formation changes: (activation step K, {follower id: (dx, dy)}), as the agents do them at
+    # tick K: offsets switch, group B's estimates shift by Δd (neighbours' delayed/held copies too,
+    # as receivers translate by formation version), group A's ς shifts by −a v_r ΔY_e
+    formation_switches: tuple[tuple[int, dict[int, tuple[float, float]]], ...] = ()
 
 
 @dataclass
@@ -107,6 +111,7 @@ class _Sim:
         a_ids = [i for i in self.ids if fleet.group(i) == "A"]
         b_ids = [i for i in self.ids if fleet.group(i) == "B"]
         order = [LEADER_ID] + a_ids + b_ids  # internal index -> robot id
+        self.order = order
         index = {rid: n for n, rid in enumerate(order)}
         self.nA, self.nB, self.n = len(a_ids), len(b_ids), len(order)  # n = N + 1
         self.S = S = len(initials)
@@ -238,10 +243,13 @@ class _Sim:
         wall0 = time.perf_counter()
         tick_report = max(1, K // 200)
 
+        switches = {int(step): offs for step, offs in opt.formation_switches}
         for k in range(K + 1):
             t = tick_time(k, dt)
             v_r, w_r, dv_r = reference(f.leader, t)
             s, c = np.sin(self.th), np.cos(self.th)
+            if k in switches:
+                self._switch_formation(switches[k], v_r, s, c)
             xm, ym, noise_max = self._measure()
 
             # ground truth: errors of every follower, min distance, convergence
@@ -318,6 +326,27 @@ class _Sim:
             x_e=xe_rec, y_e=ye_rec, estimates=est_rec, min_distance_m=np.sqrt(self.min_d2),
             follower_convergence_s=conv, convergence_time_s=conv_all, n_ticks=K, dt_s=dt, wall_time_s=wall,
         )
+
+    def _switch_formation(self, offsets: dict[int, tuple[float, float]], v_r: float, s, c) -> None:
+        """A live formation change at the start of this tick (agent.core.AgentCore.maybe_switch)."""
+        new = np.array([offsets[i] for i in self.order[1:]], dtype=float).T  # (2, N) internal order
+        dd = new - self.d
+        nA = self.nA
+        if self.nB:  # ê_i += d_i0,new - d_i0,old (exact: e_i contains d_i0)
+            self.pub[0, :, 1 + nA:] += dd[0, nA:]
+            self.pub[1, :, 1 + nA:] += dd[1, nA:]
+        if self.delay and hasattr(self, "hist"):  # copies in flight: receivers translate them by version
+            self.hist[:, 0, :, 1:] += dd[0]
+            self.hist[:, 1, :, 1:] += dd[1]
+        if self.opt.loss > 0 and hasattr(self, "held"):
+            self.held[0] += dd[0, self.src - 1]
+            self.held[1] += dd[1, self.src - 1]
+        if nA:  # keep ŝ_e = ς + a v_r y_e continuous across the jump of y_e
+            A = slice(1, 1 + nA)
+            dy_e = laws.tracking_errors(dd[0, :nA], dd[1, :nA], s[:, A], c[:, A])[1]
+            self.varsigma -= (self.fleet.gains.a * v_r) * dy_e
+        self.d[:] = new  # in place: the run loop holds views of it
+        self.dij = self.d[:, self.dst - 1] - self.d[:, self.src - 1]
 
     def _step_group_b(self, k, xm, ym, sB, cB, vB, v_r, w_r) -> None:
         e = self.pub
