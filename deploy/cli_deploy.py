@@ -1,10 +1,244 @@
-"""`fleet deploy up|down|status|certs`: one agent per robot where the fleet file places it."""
+"""`fleet deploy up|down|status`: one agent per robot where the fleet file places it.
+
+    fleet deploy up FLEET [--with-world] [--dry-run]   start (local: a detached supervisor; remote: systemd over ssh)
+    fleet deploy status FLEET                          which processes run (pid files / systemctl), who is alive
+    fleet deploy down FLEET                            stop them (SIGTERM, SIGKILL after a grace)
+
+See deploy/launcher.py for the plan, the Zenoh topology and the targets.
+"""
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
 
 import typer
 
 deploy_app = typer.Typer(no_args_is_help=True, help="Launch and stop a fleet's processes on their hosts.")
+
+FleetArg = typer.Argument(..., help="fleet file (TOML)")
+DryRun = typer.Option(False, "--dry-run", help="print the exact commands (ssh, scp, systemctl, ...) and run nothing")
+StateDir = typer.Option(None, "--state-dir", help="logs, pid files, rendered files (default .fleet/<fleet name>/)")
+Target = typer.Option(None, "--target", help="local | remote (default: local when every host is this machine)")
+Runner = typer.Option(None, "--runner", help="remote: systemd (default) | supervisor (the pid-file supervisor)")
+Exec = typer.Option(None, "--exec", help="remote exec: ssh (default) | netns (hosts are network namespaces)")
+Netns = typer.Option([], "--netns", help="with --exec netns: HOST=NAMESPACE (repeatable)")
+SshUser = typer.Option(None, "--ssh-user", help="ssh user (default [deploy] ssh_user, else ssh's default)")
+Grace = typer.Option(8.0, "--grace", help="seconds between SIGTERM and SIGKILL")
+
+
+def _load(path: Path):
+    from shared.fleetfile import FleetFileError, load_fleet
+
+    try:
+        return load_fleet(path)
+    except FleetFileError as err:
+        typer.echo(str(err), err=True)
+        raise typer.Exit(2)
+
+
+def _transport(fleet, exec_: str | None, netns: list[str], ssh_user: str | None):
+    from deploy.launcher import NetnsTransport, SshTransport
+
+    if exec_ in (None, "ssh"):
+        return SshTransport(ssh_user or fleet.deploy.ssh_user) if exec_ == "ssh" or ssh_user else None
+    if exec_ == "netns":
+        try:
+            mapping = dict(item.split("=", 1) for item in netns)
+        except ValueError:
+            raise typer.BadParameter("expected HOST=NAMESPACE", param_hint="--netns")
+        return NetnsTransport(mapping)
+    raise typer.BadParameter("must be ssh or netns", param_hint="--exec")
+
+
+def _launcher(fleet_path: Path, *, with_world, state_dir, target, runner, exec_, netns, ssh_user, grace, dry_run,
+              seed: int = 0, world_duration: float | None = None, use_record: bool = False):
+    from deploy.launcher import DEFAULT_WORLD_DURATION_S, DeployError, Launcher, make_plan
+
+    fleet = _load(fleet_path)
+    state = Path(state_dir or Path(".fleet") / fleet.name)
+    rec = {}
+    if use_record and (state / "deployment.json").exists():
+        rec = json.loads((state / "deployment.json").read_text())
+    if with_world is None and "with_world" in rec:
+        with_world = rec["with_world"]
+    transport = _transport(fleet, exec_, netns, ssh_user)
+    if transport is None and rec.get("transport") and exec_ is None:
+        from deploy.launcher import transport_from
+
+        transport = transport_from(rec["transport"])
+    try:
+        plan = make_plan(fleet_path, fleet, with_world=with_world, seed=seed,
+                         world_duration_s=world_duration or DEFAULT_WORLD_DURATION_S)
+        if runner is None:
+            runner = rec.get("runner") or ("supervisor" if transport is not None and transport.shared_fs else "systemd")
+        return Launcher(plan, target=target or rec.get("target") or "auto", state_dir=state, transport=transport,
+                        runner=runner, grace_s=grace, dry_run=dry_run, out=typer.echo)
+    except DeployError as err:
+        typer.echo(f"fleet deploy: {err}", err=True)
+        raise typer.Exit(2)
+
+
+def _plan_table(launcher) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"fleet {launcher.fleet.name}: {launcher.target} target ({launcher.runner})")
+    for col in ("host", "process", "role", "restart"):
+        t.add_column(col, no_wrap=True)
+    for host in launcher.hosts():
+        for p in launcher.on(host):
+            t.add_row(p.host, p.name, p.role, "yes" if p.restart else "no")
+    Console(stderr=True).print(t)
+
+
+@deploy_app.command()
+def up(
+    fleet: Path = FleetArg,
+    dry_run: bool = DryRun,
+    with_world: Optional[bool] = typer.Option(None, "--with-world/--no-world",
+                                              help="run the sim world too (default: on when every robot is simulated "
+                                                   "and local, off for real robots)"),
+    state_dir: Optional[Path] = StateDir,
+    target: Optional[str] = Target,
+    runner: Optional[str] = Runner,
+    exec_: Optional[str] = Exec,
+    netns: list[str] = Netns,
+    ssh_user: Optional[str] = SshUser,
+    foreground: bool = typer.Option(False, "--foreground", help="local: supervise in the foreground (Ctrl-C stops)"),
+    wait: bool = typer.Option(True, "--wait/--no-wait", help="wait until every process is alive (liveliness)"),
+    ready_timeout: float = typer.Option(60.0, "--ready-timeout", help="seconds to wait for liveliness"),
+    wait_from: Optional[str] = typer.Option(None, "--wait-from", help="check liveliness from this host (through the "
+                                                                        "remote exec) instead of from here"),
+    seed: int = typer.Option(0, "--seed", help="world: initial state seed"),
+    world_duration: float = typer.Option(3600.0, "--world-duration", help="world: seconds before the simulation ends"),
+    grace: float = Grace,
+) -> None:
+    """Start the fleet: routers, leader, bridge, one agent per robot (and the world with --with-world).
+
+    Local target: a detached supervisor restarts any process that exits (not the world); logs and pid
+    files in the state dir. Remote target: per host, the fleet file, an env file and a systemd unit per
+    process (Restart=always), over ssh. Exit code 0 when everyone is alive, 3 when not yet (they keep
+    running: see `fleet deploy status`)."""
+    from deploy.launcher import DeployError
+
+    lau = _launcher(fleet, with_world=with_world, state_dir=state_dir, target=target, runner=runner, exec_=exec_,
+                    netns=netns, ssh_user=ssh_user, grace=grace, dry_run=dry_run, seed=seed,
+                    world_duration=world_duration)
+    if not dry_run:
+        for note in lau.plan.notes:
+            typer.echo(note, err=True)
+        _plan_table(lau)
+    try:
+        if foreground:
+            if dry_run:
+                raise DeployError("--foreground and --dry-run: nothing to do")
+            raise typer.Exit(lau.foreground())
+        res = lau.up()
+    except DeployError as err:
+        typer.echo(f"fleet deploy up: {err}", err=True)
+        raise typer.Exit(1)
+    if dry_run:
+        return
+    typer.echo(f"started {len(lau.plan.procs)} processes on {len(lau.hosts())} host(s); state in {lau.state}", err=True)
+    if not wait:
+        return
+    import time
+
+    r = lau.wait(ready_timeout, wait_from=wait_from)
+    elapsed = time.time() - res["t_start"]
+    if r.get("missing"):
+        typer.echo(f"not alive after {elapsed:.1f} s: {', '.join(k.rsplit('/alive/', 1)[-1] for k in r['missing'])}"
+                   f"{' (' + r['error'] + ')' if r.get('error') else ''}; see `fleet deploy status {fleet}` and the logs "
+                   f"in {lau.state}", err=True)
+        raise typer.Exit(3)
+    typer.echo(f"all {len(r['seen'])} processes alive {max(r['seen'].values(), default=0):.1f} s after the wait began "
+               f"({elapsed:.1f} s after up)")
+
+
+@deploy_app.command()
+def down(
+    fleet: Path = FleetArg,
+    dry_run: bool = DryRun,
+    state_dir: Optional[Path] = StateDir,
+    target: Optional[str] = Target,
+    runner: Optional[str] = Runner,
+    exec_: Optional[str] = Exec,
+    netns: list[str] = Netns,
+    ssh_user: Optional[str] = SshUser,
+    grace: float = Grace,
+) -> None:
+    """Stop the fleet: the supervisor (or the systemd units), then by pid anything left (SIGTERM, SIGKILL after --grace)."""
+    from deploy.launcher import DeployError
+
+    lau = _launcher(fleet, with_world=None, state_dir=state_dir, target=target, runner=runner, exec_=exec_,
+                    netns=netns, ssh_user=ssh_user, grace=grace, dry_run=dry_run, use_record=True)
+    try:
+        outs = lau.down()
+    except DeployError as err:
+        typer.echo(f"fleet deploy down: {err}", err=True)
+        raise typer.Exit(1)
+    for o in outs:
+        if o:
+            try:
+                for name, what in json.loads(o).items():
+                    typer.echo(f"  {name:<14} {what}")
+            except ValueError:
+                typer.echo(o)
+
+
+@deploy_app.command()
+def status(
+    fleet: Path = FleetArg,
+    dry_run: bool = DryRun,
+    state_dir: Optional[Path] = StateDir,
+    target: Optional[str] = Target,
+    runner: Optional[str] = Runner,
+    exec_: Optional[str] = Exec,
+    netns: list[str] = Netns,
+    ssh_user: Optional[str] = SshUser,
+    live: bool = typer.Option(True, "--live/--no-live", help="also ask the fleet network who is alive (liveliness)"),
+    as_json: bool = typer.Option(False, "--json", help="print JSON"),
+) -> None:
+    """Which processes run (pid files, or systemctl is-active), their restarts, and who is alive on the fleet network.
+    Exit code 0 when every process runs, 1 otherwise."""
+    from deploy.launcher import DeployError, wait_alive
+
+    lau = _launcher(fleet, with_world=None, state_dir=state_dir, target=target, runner=runner, exec_=exec_,
+                    netns=netns, ssh_user=ssh_user, grace=8.0, dry_run=dry_run, use_record=True)
+    try:
+        st = lau.status()
+    except DeployError as err:
+        typer.echo(f"fleet deploy status: {err}", err=True)
+        raise typer.Exit(1)
+    if dry_run:
+        return
+    alive = None
+    if live:
+        snap = wait_alive(lau.fleet.network.fleet_endpoint, [], 1.5, prefix=f"fleet/{lau.fleet.name}")
+        alive = set(snap["alive"]) if not snap.get("error") else None
+    tokens = {p.name: k for p in lau.plan.procs if (k := lau.plan.token_of(p)) is not None}
+    if as_json:
+        for name, e in st.items():
+            if alive is not None and name in tokens:
+                e["alive"] = tokens[name] in alive
+        typer.echo(json.dumps(st, indent=1))
+    else:
+        from rich.console import Console
+        from rich.table import Table
+
+        t = Table(title=f"fleet {lau.fleet.name} ({lau.target}, {lau.runner})")
+        for col in ("host", "process", "role", "state", "pid", "restarts", "uptime s", "alive"):
+            t.add_column(col, no_wrap=True)
+        for p in lau.plan.procs:
+            e = st.get(p.name, {})
+            a = "" if alive is None or p.name not in tokens else ("yes" if tokens[p.name] in alive else "no")
+            t.add_row(p.host, p.name, p.role, str(e.get("state", "?")), str(e.get("pid") or ""),
+                      str(e.get("restarts", "")), str(e.get("uptime_s") or ""), a)
+        Console().print(t)
+    if not all(e.get("running") for name, e in st.items() if e.get("state") != "exited"):
+        raise typer.Exit(1)
 
 
 def register(app: typer.Typer) -> None:

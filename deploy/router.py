@@ -1,0 +1,75 @@
+"""A standalone Zenoh router process (`fleet router --listen ENDPOINT`, or
+`python -m deploy.router --listen ENDPOINT`).
+
+In a deployment someone must listen: one router on the fleet network (at
+network.fleet_endpoint, on the leader's host) and, when the bridge reads frames from a
+mocap network (the sim world), one on the mocap network (at network.mocap_endpoint, on the
+bridge's host). Never one router for both: that would join the two networks, and world-frame
+poses must stay off the fleet network. Everyone else is a client.
+
+The router logs who comes and goes (liveliness under `watch`, default `fleet/**`, only the
+key: never a payload), runs until SIGINT/SIGTERM, and closes its session on the way out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+
+log = logging.getLogger("router")
+
+
+def run_router(listen: list[str], connect: list[str] | None = None, *, watch: str | None = "fleet/**",
+               multicast: bool = False, stop: threading.Event | None = None, ready: threading.Event | None = None,
+               tls: dict | None = None) -> int:
+    """Run a Zenoh router listening on `listen` (and connecting to other routers in `connect`)
+    until `stop` is set (SIGINT/SIGTERM set it when this runs on the main thread).
+    Returns the exit code: 0 on a clean stop, 1 if the router could not start."""
+    from shared.proc import install_stop, setup_logging
+    from shared.zenoh_bus import SessionConfig, init_logging, open_bus
+
+    setup_logging("router")
+    init_logging()
+    if stop is None:
+        stop = install_stop() if threading.current_thread() is threading.main_thread() else threading.Event()
+    if not listen:
+        log.error("router: nothing to listen on (--listen ENDPOINT)")
+        return 1
+    try:
+        bus = open_bus(SessionConfig(mode="router", listen=tuple(listen), connect=tuple(connect or ()),
+                                     multicast=multicast, tls=tls))
+    except Exception as err:
+        log.error("router: cannot listen on %s: %s", ", ".join(listen), err)
+        return 1
+    try:
+        if watch:
+            bus.watch_alive(watch)
+        log.info("router %s listening on %s%s", bus.session_id(), ", ".join(listen),
+                 f", connected to {', '.join(connect)}" if connect else "")
+        if ready is not None:
+            ready.set()
+        while not stop.is_set():
+            ev = bus.next_event(0.5)
+            while ev is not None:
+                if ev.kind in ("alive", "gone"):
+                    log.info("%s %s", "up  " if ev.kind == "alive" else "gone", ev.key)
+                ev = bus.next_event(0.0) if not stop.is_set() else None
+        return 0
+    finally:
+        bus.close()
+        log.info("router stopped")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="fleet router", description=__doc__.split("\n\n")[0])
+    p.add_argument("--listen", action="append", default=[], required=True, help="endpoint, e.g. tcp/10.0.0.1:7447")
+    p.add_argument("--connect", action="append", default=[], help="another router's endpoint (repeatable)")
+    p.add_argument("--watch", default="fleet/**", help="log liveliness changes under this key ('' = none)")
+    a = p.parse_args(argv)
+    return run_router(a.listen, a.connect, watch=a.watch or None)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
