@@ -478,3 +478,39 @@ def test_estop_reaches_every_agent_within_100ms_and_resume_restores_motion(paper
         raise out["error"]
     summary = out["summary"]
     assert all(code == 0 for code in summary["exit_codes"].values()), summary["exit_codes"]
+
+
+def test_watch_refreshes_the_table_until_told_to_stop(paper):
+    import io
+
+    from rich.console import Console
+
+    net = MemoryNetwork()
+    keys = Keys(paper.name)
+    agent = net.bus()
+    tool = net.bus()
+    agent.token(keys.alive("agent", 2))
+    body = {"role": "agent", "robot": 2, "group": "A", "rate_hz": 50.0, "formation_version": 0, "health": "ok",
+            "estop": False}
+    feeder_stop = threading.Event()
+
+    def feed():  # an agent's status every 50 ms, bounded
+        for _ in range(200):
+            if feeder_stop.wait(0.05):
+                return
+            agent.put(f"{keys.status}/agent/2", json.dumps(body).encode())
+
+    t = threading.Thread(target=feed, daemon=True)
+    t.start()
+    buf = io.StringIO()
+    try:
+        t0 = time.monotonic()
+        op.watch_status(tool, paper, Console(file=buf, width=140), refresh_s=0.2, max_refreshes=3)
+        assert time.monotonic() - t0 < 5.0
+    finally:
+        feeder_stop.set()
+        t.join(5.0)
+        agent.close()
+        tool.close()
+    text = buf.getvalue()
+    assert "fleet 'paper': 1 of 7 up" in text and "│ agent  │  2 │ ●" in text
