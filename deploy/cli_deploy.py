@@ -26,6 +26,8 @@ Exec = typer.Option(None, "--exec", help="remote exec: ssh (default) | netns (ho
 Netns = typer.Option([], "--netns", help="with --exec netns: HOST=NAMESPACE (repeatable)")
 SshUser = typer.Option(None, "--ssh-user", help="ssh user (default [deploy] ssh_user, else ssh's default)")
 Grace = typer.Option(8.0, "--grace", help="seconds between SIGTERM and SIGKILL")
+TlsDir = typer.Option(None, "--tls-dir", help="secure the fleet network: mutual TLS with these certificates (from "
+                                              "`fleet deploy certs`) and the fleet's access-control list")
 
 
 def _load(path: Path):
@@ -53,7 +55,7 @@ def _transport(fleet, exec_: str | None, netns: list[str], ssh_user: str | None)
 
 
 def _launcher(fleet_path: Path, *, with_world, state_dir, target, runner, exec_, netns, ssh_user, grace, dry_run,
-              seed: int = 0, world_duration: float | None = None, use_record: bool = False):
+              seed: int = 0, world_duration: float | None = None, use_record: bool = False, tls_dir=None):
     from deploy.launcher import DEFAULT_WORLD_DURATION_S, DeployError, Launcher, make_plan
 
     fleet = _load(fleet_path)
@@ -63,6 +65,8 @@ def _launcher(fleet_path: Path, *, with_world, state_dir, target, runner, exec_,
         rec = json.loads((state / "deployment.json").read_text())
     if with_world is None and "with_world" in rec:
         with_world = rec["with_world"]
+    if tls_dir is None and rec.get("tls_dir"):
+        tls_dir = rec["tls_dir"]
     transport = _transport(fleet, exec_, netns, ssh_user)
     if transport is None and rec.get("transport") and exec_ is None:
         from deploy.launcher import transport_from
@@ -70,11 +74,11 @@ def _launcher(fleet_path: Path, *, with_world, state_dir, target, runner, exec_,
         transport = transport_from(rec["transport"])
     try:
         plan = make_plan(fleet_path, fleet, with_world=with_world, seed=seed,
-                         world_duration_s=world_duration or DEFAULT_WORLD_DURATION_S)
+                         world_duration_s=world_duration or DEFAULT_WORLD_DURATION_S, tls=tls_dir is not None)
         if runner is None:
             runner = rec.get("runner") or ("supervisor" if transport is not None and transport.shared_fs else "systemd")
         return Launcher(plan, target=target or rec.get("target") or "auto", state_dir=state, transport=transport,
-                        runner=runner, grace_s=grace, dry_run=dry_run, out=typer.echo)
+                        runner=runner, grace_s=grace, dry_run=dry_run, out=typer.echo, tls_dir=tls_dir)
     except DeployError as err:
         typer.echo(f"fleet deploy: {err}", err=True)
         raise typer.Exit(2)
@@ -114,6 +118,7 @@ def up(
     seed: int = typer.Option(0, "--seed", help="world: initial state seed"),
     world_duration: float = typer.Option(3600.0, "--world-duration", help="world: seconds before the simulation ends"),
     grace: float = Grace,
+    tls_dir: Optional[Path] = TlsDir,
 ) -> None:
     """Start the fleet: routers, leader, bridge, one agent per robot (and the world with --with-world).
 
@@ -125,7 +130,7 @@ def up(
 
     lau = _launcher(fleet, with_world=with_world, state_dir=state_dir, target=target, runner=runner, exec_=exec_,
                     netns=netns, ssh_user=ssh_user, grace=grace, dry_run=dry_run, seed=seed,
-                    world_duration=world_duration)
+                    world_duration=world_duration, tls_dir=tls_dir)
     if not dry_run:
         for note in lau.plan.notes:
             typer.echo(note, err=True)
@@ -146,7 +151,11 @@ def up(
         return
     import time
 
-    r = lau.wait(ready_timeout, wait_from=wait_from)
+    try:
+        r = lau.wait(ready_timeout, wait_from=wait_from)
+    except DeployError as err:
+        typer.echo(f"fleet deploy up: {err}", err=True)
+        raise typer.Exit(1)
     elapsed = time.time() - res["t_start"]
     if r.get("missing"):
         typer.echo(f"not alive after {elapsed:.1f} s: {', '.join(k.rsplit('/alive/', 1)[-1] for k in r['missing'])}"
@@ -216,7 +225,7 @@ def status(
         return
     alive = None
     if live:
-        snap = wait_alive(lau.fleet.network.fleet_endpoint, [], 1.5, prefix=f"fleet/{lau.fleet.name}")
+        snap = wait_alive(lau.fleet_endpoint(), [], 1.5, prefix=f"fleet/{lau.fleet.name}", tls=lau.operator_tls())
         alive = set(snap["alive"]) if not snap.get("error") else None
     tokens = {p.name: k for p in lau.plan.procs if (k := lau.plan.token_of(p)) is not None}
     if as_json:
@@ -239,6 +248,25 @@ def status(
         Console().print(t)
     if not all(e.get("running") for name, e in st.items() if e.get("state") != "exited"):
         raise typer.Exit(1)
+
+
+@deploy_app.command()
+def certs(
+    fleet: Path = FleetArg,
+    out: Path = typer.Option(..., "--out", help="directory for the CA and one key + certificate per identity"),
+    host: list[str] = typer.Option([], "--host", help="an address the router is reached at (repeatable; default: "
+                                                     "network.fleet_endpoint's host, 127.0.0.1, localhost)"),
+    valid_days: int = typer.Option(365, "--valid-days"),
+) -> None:
+    """Make the fleet's certificates (CA; robot-<id>, leader, bridge, world, operator, router) for
+    `fleet deploy up --tls-dir`: each host then gets only the CA and its own processes' keys."""
+    from deploy.launcher import _endpoint_host
+    from shared.security import make_certs
+
+    f = _load(fleet)
+    hosts = tuple(dict.fromkeys(host or [_endpoint_host(f.network.fleet_endpoint), "127.0.0.1", "localhost"]))
+    d = make_certs(f, out, hosts=hosts, valid_days=valid_days)
+    typer.echo(f"certificates for fleet {f.name!r} in {d} (router reachable at {', '.join(hosts)})")
 
 
 def register(app: typer.Typer) -> None:

@@ -74,6 +74,7 @@ class ProcSpec:
     env: dict[str, str] = field(default_factory=dict)
     restart: bool = True
     robot: int | None = None
+    identity: str | None = None  # its certificate (secured fleets): robot-<id>, leader, bridge, world, router
 
     def argv(self, python: str, fleet_file: str) -> list[str]:
         return [python] + [fleet_file if a == FLEET_FILE_TOKEN else a for a in self.args]
@@ -86,6 +87,7 @@ class Plan:
     procs: list[ProcSpec]
     with_world: bool
     notes: list[str] = field(default_factory=list)
+    tls: bool = False  # fleet network on mutual TLS with the fleet's access-control list
 
     def hosts(self) -> list[str]:
         """Hosts in start order: the fleet router's first, then the mocap router's, then the rest."""
@@ -144,7 +146,10 @@ def default_with_world(fleet: FleetFile) -> tuple[bool, str]:
 
 def make_plan(fleet_path: str | Path, fleet: FleetFile | None = None, *, with_world: bool | None = None,
               seed: int = 0, world_duration_s: float = DEFAULT_WORLD_DURATION_S,
-              world_ready_timeout_s: float = 600.0) -> Plan:
+              world_ready_timeout_s: float = 600.0, tls: bool = False) -> Plan:
+    """Who runs where. `tls`: the fleet network on mutual TLS (certificates of `fleet deploy certs`
+    in each host's `certs/`, only the ones its processes present), the router enforcing the
+    fleet's access-control list; the mocap network stays as it is (inside the lab)."""
     fleet_path = Path(fleet_path)
     fleet = fleet or load_fleet(fleet_path)
     dep, net = fleet.deploy, fleet.network
@@ -159,10 +164,15 @@ def make_plan(fleet_path: str | Path, fleet: FleetFile | None = None, *, with_wo
     if with_world and dep.mocap_system:
         notes.append(f"bridge: frames from the sim world, not from {dep.mocap_system} (--with-world)")
     fep, mep = net.fleet_endpoint, net.mocap_endpoint
-    common = ["--fleet-endpoint", fep]
+    sec: list[str] = []
+    if tls:
+        fep = "tls/" + fep.split("/", 1)[1]
+        sec = ["--tls-dir", "certs"]
+    common = ["--fleet-endpoint", fep, *sec]
     env = {"PYTHONUNBUFFERED": "1"}
     procs = [ProcSpec("router-fleet", "router", fleet_router_host,
-                      ["-m", "deploy.router", "--listen", fep, "--watch", f"fleet/{fleet.name}/alive/**"], dict(env))]
+                      ["-m", "deploy.router", "--listen", fep, "--watch", f"fleet/{fleet.name}/alive/**",
+                       *(sec + ["--acl-fleet", FLEET_FILE_TOKEN] if tls else [])], dict(env), identity="router")]
     if not live_mocap:
         procs.append(ProcSpec("router-mocap", "router", mocap_router_host,
                               ["-m", "deploy.router", "--listen", mep, "--watch", ""], dict(env)))
@@ -171,19 +181,21 @@ def make_plan(fleet_path: str | Path, fleet: FleetFile | None = None, *, with_wo
                               ["-m", "deploy.cli", "world", FLEET_FILE_TOKEN, "--mode", "realtime", *common,
                                "--mocap-endpoint", mep, "--duration", repr(float(world_duration_s)), "--seed",
                                str(seed), "--ready-timeout", repr(float(world_ready_timeout_s))], dict(env),
-                              restart=False))
+                              restart=False, identity="world"))
     bridge_src = (["--mocap-system", dep.mocap_system, "--mocap-host", dep.mocap_host] if live_mocap
                   else ["--mocap-endpoint", mep])
     procs.append(ProcSpec("bridge", "bridge", dep.bridge_host,
-                          ["-m", "deploy.cli", "bridge", FLEET_FILE_TOKEN, *common, *bridge_src], dict(env)))
+                          ["-m", "deploy.cli", "bridge", FLEET_FILE_TOKEN, *common, *bridge_src], dict(env),
+                          identity="bridge"))
     procs.append(ProcSpec("leader", "leader", dep.leader_host,
-                          ["-m", "deploy.cli", "leader", FLEET_FILE_TOKEN, "--mode", "realtime", *common], dict(env)))
+                          ["-m", "deploy.cli", "leader", FLEET_FILE_TOKEN, "--mode", "realtime", *common], dict(env),
+                          identity="leader"))
     for rid in fleet.follower_ids:
         r = fleet.robot(rid)
         procs.append(ProcSpec(f"agent{rid}", "agent", r.host,
                               ["-m", "deploy.cli", "agent", FLEET_FILE_TOKEN, "--robot", str(rid), "--mode", "realtime",
-                               *common], dict(env, FLEET_ROBOT=str(rid)), robot=rid))
-    plan = Plan(fleet, fleet_path, procs, with_world, notes)
+                               *common], dict(env, FLEET_ROBOT=str(rid)), robot=rid, identity=f"robot-{rid}"))
+    plan = Plan(fleet, fleet_path, procs, with_world, notes, tls=tls)
     if not plan.local:  # several machines: a loopback endpoint is only fine inside one host
         users = {"network.fleet_endpoint": (fep, {p.host for p in procs})}
         if not live_mocap:
@@ -461,7 +473,7 @@ def host_status(state_dir: Path) -> dict:
 
 
 def wait_alive(endpoint: str, expected: list[str], timeout_s: float, *, prefix: str | None = None,
-               multicast: bool = False) -> dict:
+               multicast: bool = False, tls: dict | None = None) -> dict:
     """Join the fleet network at `endpoint` as a client and wait until every `expected`
     liveliness token is up (or the timeout). Returns {"seen": {key: s after start}, "alive":
     [...], "missing": [...], "elapsed_s": ...}. With `expected` empty: a snapshot."""
@@ -473,7 +485,7 @@ def wait_alive(endpoint: str, expected: list[str], timeout_s: float, *, prefix: 
     bus = None
     while bus is None:
         try:
-            bus = open_bus(SessionConfig(mode="client", connect=(endpoint,), multicast=multicast,
+            bus = open_bus(SessionConfig(mode="client", connect=(endpoint,), multicast=multicast, tls=tls,
                                          extra={"connect/timeout_ms": 1000}))
         except Exception:
             if time.monotonic() >= deadline:
@@ -684,7 +696,8 @@ class Launcher:
 
     def __init__(self, plan: Plan, *, target: str = "auto", state_dir: str | Path | None = None,
                  transport: Transport | None = None, runner: str = "systemd", grace_s: float = DEFAULT_GRACE_S,
-                 dry_run: bool = False, out=print, local_python: str | None = None):
+                 dry_run: bool = False, out=print, local_python: str | None = None,
+                 tls_dir: str | Path | None = None):
         self.plan, self.fleet = plan, plan.fleet
         self.target = ("local" if plan.local else "remote") if target == "auto" else target
         if self.target not in ("local", "remote"):
@@ -702,6 +715,14 @@ class Launcher:
                               "runner supervisor")
         self.grace_s, self.dry_run, self.out = grace_s, dry_run, out
         self.local_python = local_python or sys.executable
+        self.tls_dir = Path(tls_dir).absolute() if tls_dir else None
+        if plan.tls and self.tls_dir is None:
+            raise DeployError("a TLS plan needs the certificates: --tls-dir DIR (from `fleet deploy certs`)")
+        if self.tls_dir is not None:
+            missing = [f for f in self._cert_files(self.plan.procs) if not (self.tls_dir / f).is_file()]
+            if missing:
+                raise DeployError(f"{self.tls_dir}: missing certificate file(s) {', '.join(missing)} "
+                                  "(make them with `fleet deploy certs`)")
 
     # ------------------------------------------------------------ layout
     def hosts(self) -> list[str]:
@@ -736,6 +757,22 @@ class Launcher:
             return ["systemctl", "--user", *args]
         return ["sudo", "systemctl", *args]
 
+    @staticmethod
+    def _cert_files(procs: list[ProcSpec]) -> list[str]:
+        """What a host needs: the CA, and the key and certificate of each identity its processes present."""
+        out = ["ca.pem"]
+        for p in procs:
+            if p.identity and f"{p.identity}.pem" not in out:
+                out += [f"{p.identity}.pem", f"{p.identity}.key"]
+        return out
+
+    def operator_tls(self) -> dict | None:
+        if self.tls_dir is None:
+            return None
+        from shared.security import tls_client
+
+        return tls_client(self.tls_dir, "operator")
+
     # ---------------------------------------------------------- rendering
     def render(self) -> dict[str, list[Path]]:
         """Write every host's files here (fleet file, spec or units, env files). {host: files}."""
@@ -758,6 +795,14 @@ class Launcher:
                                              fleet_file="fleet.toml", scope=self.fleet.deploy.systemd,
                                              user=self.fleet.deploy.ssh_user))
                     out.append(u)
+            if self.tls_dir is not None:  # only this host's identities: a robot never holds another's key
+                (d / "certs").mkdir(exist_ok=True)
+                for name in self._cert_files(self.on(host)):
+                    dst = d / "certs" / name
+                    shutil.copyfile(self.tls_dir / name, dst)
+                    if name.endswith(".key"):
+                        dst.chmod(0o600)
+                    out.append(dst)
             if self.runner == "supervisor":
                 spec = {"fleet": self.fleet.name, "host": host, "state_dir": hdir, "grace_s": self.grace_s,
                         "procs": [{"name": p.name, "role": p.role, "host": p.host,
@@ -785,7 +830,7 @@ class Launcher:
             unit_dir = None
             if self.runner == "systemd":
                 unit_dir = ".config/systemd/user" if self.fleet.deploy.systemd == "user" else None
-            dirs = [hdir] + ([unit_dir] if unit_dir else [])
+            dirs = [hdir] + ([unit_dir] if unit_dir else []) + ([f"{hdir}/certs"] if self.tls_dir is not None else [])
             if self.target == "remote":
                 steps.append(Step(t.mkdir_argv(host, *dirs)))
                 if self.runner == "systemd" and self.fleet.deploy.systemd == "user":
@@ -794,12 +839,17 @@ class Launcher:
             for f in files[host]:
                 if self.runner == "systemd" and f.name.endswith(".service"):
                     dst = f"{unit_dir}/{f.name}" if unit_dir else f"{hdir}/{f.name}"
+                elif f.parent.name == "certs":
+                    dst = f"{hdir}/certs/{f.name}"
                 else:
                     dst = f"{hdir}/{f.name}"
                 if self.target == "remote" or self.transport.shared_fs:
                     s = self._copy(host, f, dst)
                     if s is not None:
                         steps.append(s)
+            if self.tls_dir is not None and not t.shared_fs:  # scp does not keep the keys' mode
+                steps.append(Step(t.wrap(host, ["chmod", "600", *[f"{hdir}/certs/{n}" for n in
+                                                                  self._cert_files(self.on(host)) if n.endswith(".key")]])))
             units = [unit_name(self.fleet, p) for p in self.on(host)]
             if self.runner == "systemd":
                 if self.fleet.deploy.systemd == "system":
@@ -846,7 +896,7 @@ class Launcher:
         if step.local_copy is not None:
             src, dst = step.local_copy
             Path(dst).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src, dst)
+            shutil.copy2(src, dst)  # keeps the mode: private keys stay 0600
             return None
         if step.spawn:
             log_path = Path(step.argv[-1]).parent / "supervisor.log"
@@ -862,6 +912,7 @@ class Launcher:
 
     def _record(self) -> None:
         rec = {"fleet": self.fleet.name, "fleet_path": str(self.plan.fleet_path.absolute()), "target": self.target,
+               "tls_dir": str(self.tls_dir) if self.tls_dir else None,
                "runner": self.runner, "transport": self.transport.describe(), "with_world": self.plan.with_world,
                "hosts": self.hosts(), "started": time.time(),
                "procs": [asdict(p) for p in self.plan.procs]}
@@ -940,11 +991,17 @@ class Launcher:
                     out[p.name] = dict(e, host=host, role=p.role)
         return out
 
+    def fleet_endpoint(self) -> str:
+        ep = self.fleet.network.fleet_endpoint
+        return "tls/" + ep.split("/", 1)[1] if self.plan.tls else ep
+
     def wait(self, timeout_s: float, wait_from: str | None = None) -> dict:
         expected = self.plan.expected_tokens()
-        ep = self.fleet.network.fleet_endpoint
+        ep = self.fleet_endpoint()
         if wait_from is None:
-            return wait_alive(ep, expected, timeout_s, multicast=self.fleet.network.multicast)
+            return wait_alive(ep, expected, timeout_s, multicast=self.fleet.network.multicast, tls=self.operator_tls())
+        if self.plan.tls:
+            raise DeployError("--wait-from with TLS: not supported (the operator certificate stays here)")
         argv = [self.python(), "-m", "deploy.launcher", "wait-alive", "--endpoint", ep, "--timeout", repr(timeout_s),
                 *[a for k in expected for a in ("--expect", k)]]
         res = subprocess.run(self.transport.wrap(wait_from, argv), capture_output=True, text=True,
@@ -959,9 +1016,9 @@ def launcher_from_record(state_dir: Path, plan: Plan | None = None, **kw) -> Lau
     """A Launcher for what `up` recorded in state_dir/deployment.json (target, runner, transport)."""
     rec = json.loads((Path(state_dir) / "deployment.json").read_text())
     if plan is None:
-        plan = make_plan(rec["fleet_path"], with_world=rec["with_world"])
+        plan = make_plan(rec["fleet_path"], with_world=rec["with_world"], tls=bool(rec.get("tls_dir")))
     return Launcher(plan, target=rec["target"], state_dir=state_dir, transport=transport_from(rec["transport"]),
-                    runner=rec["runner"], **kw)
+                    runner=rec["runner"], tls_dir=rec.get("tls_dir"), **kw)
 
 
 # ========================================================================= __main__

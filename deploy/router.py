@@ -23,7 +23,7 @@ log = logging.getLogger("router")
 
 def run_router(listen: list[str], connect: list[str] | None = None, *, watch: str | None = "fleet/**",
                multicast: bool = False, stop: threading.Event | None = None, ready: threading.Event | None = None,
-               tls: dict | None = None) -> int:
+               tls: dict | None = None, access_control: dict | None = None) -> int:
     """Run a Zenoh router listening on `listen` (and connecting to other routers in `connect`)
     until `stop` is set (SIGINT/SIGTERM set it when this runs on the main thread).
     Returns the exit code: 0 on a clean stop, 1 if the router could not start."""
@@ -39,15 +39,19 @@ def run_router(listen: list[str], connect: list[str] | None = None, *, watch: st
         return 1
     try:
         bus = open_bus(SessionConfig(mode="router", listen=tuple(listen), connect=tuple(connect or ()),
-                                     multicast=multicast, tls=tls))
+                                     multicast=multicast, tls=tls, access_control=access_control))
     except Exception as err:
         log.error("router: cannot listen on %s: %s", ", ".join(listen), err)
         return 1
     try:
         if watch:
             bus.watch_alive(watch)
-        log.info("router %s listening on %s%s", bus.session_id(), ", ".join(listen),
-                 f", connected to {', '.join(connect)}" if connect else "")
+        log.info("router %s listening on %s%s%s", bus.session_id(), ", ".join(listen),
+                 f", connected to {', '.join(connect)}" if connect else "",
+                 ", mutual TLS" if tls else "", )
+        if access_control:
+            log.info("access control: %d rules, default %s", len(access_control.get("rules", [])),
+                     access_control.get("default_permission"))
         if ready is not None:
             ready.set()
         while not stop.is_set():
@@ -67,8 +71,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--listen", action="append", default=[], required=True, help="endpoint, e.g. tcp/10.0.0.1:7447")
     p.add_argument("--connect", action="append", default=[], help="another router's endpoint (repeatable)")
     p.add_argument("--watch", default="fleet/**", help="log liveliness changes under this key ('' = none)")
+    p.add_argument("--tls-dir", default=None, help="certificates from `fleet deploy certs`: listen on mutual TLS "
+                                                   "with the router's certificate")
+    p.add_argument("--acl-fleet", default=None, help="fleet file whose access-control list the router enforces")
     a = p.parse_args(argv)
-    return run_router(a.listen, a.connect, watch=a.watch or None)
+    tls = acl = None
+    if a.tls_dir:
+        from shared.security import tls_server
+
+        tls = tls_server(a.tls_dir)
+    if a.acl_fleet:
+        from shared.fleetfile import load_fleet
+        from shared.security import fleet_acl
+
+        acl = fleet_acl(load_fleet(a.acl_fleet))
+    return run_router(a.listen, a.connect, watch=a.watch or None, tls=tls, access_control=acl)
 
 
 if __name__ == "__main__":

@@ -158,6 +158,46 @@ def test_transports_wrap_commands():
         NetnsTransport({}).wrap("10.9.0.3", ["true"])
 
 
+def _security_available() -> str | None:
+    """Why TLS deployments cannot be tested here (None if they can)."""
+    import importlib.util
+
+    if importlib.util.find_spec("shared.security") is None:
+        return "shared.security is not there"
+    if "--tls-dir" not in (ROOT / "deploy" / "cli.py").read_text():
+        return "the process commands have no --tls-dir"
+    return None
+
+
+def test_dry_run_with_tls_gives_each_host_only_its_own_keys(tmp_path):
+    why = _security_available()
+    if why:
+        pytest.skip(why)
+    from shared.fleetfile import load_fleet
+    from shared.security import make_certs
+
+    certs = make_certs(load_fleet(MIXED_ROS2), tmp_path / "certs", hosts=("10.42.0.1",))
+    res = CliRunner().invoke(app, ["deploy", "up", str(MIXED_ROS2), "--dry-run", "--tls-dir", str(certs),
+                                   "--state-dir", str(tmp_path / "state")])
+    assert res.exit_code == 0, res.output
+    cmds = [shlex.split(c) for c in res.output.splitlines() if c and not c.startswith("#")]
+    sent: dict[str, set[str]] = {}
+    for argv in cmds:
+        if argv[0] == "scp" and "/certs/" in argv[-1]:
+            host, path = argv[-1].split("@", 1)[1].split(":", 1)
+            sent.setdefault(host, set()).add(path.rsplit("/", 1)[-1])
+    assert sent["10.42.0.11"] == {"ca.pem", "robot-1.pem", "robot-1.key"}
+    assert sent["10.42.0.14"] == {"ca.pem", "robot-4.pem", "robot-4.key"}
+    assert sent["10.42.0.1"] == {"ca.pem", "router.pem", "router.key", "bridge.pem", "bridge.key", "leader.pem",
+                                 "leader.key"}
+    assert ["ssh", "-o", "BatchMode=yes", "-o", "ConnectTimeout=10", "ubuntu@10.42.0.11",
+            "chmod 600 fleet/mixed_ros2/certs/robot-1.key"] in cmds
+    unit = (tmp_path / "state" / "rendered" / "10.42.0.11" / "fleet-mixed_ros2-agent1.service").read_text()
+    assert "--fleet-endpoint tls/10.42.0.1:7447 --tls-dir certs" in unit
+    router = (tmp_path / "state" / "rendered" / "10.42.0.1" / "fleet-mixed_ros2-router-fleet.service").read_text()
+    assert "--listen tls/10.42.0.1:7447" in router and "--acl-fleet fleet.toml" in router
+
+
 # ============================================================ local target
 
 
@@ -221,6 +261,34 @@ def test_local_deploy_up_status_restart_down(tmp_path):
         assert res.returncode == 1  # nothing runs
         print(f"local: up -> all alive {up_s:.1f} s (CLI wall time), crashed agent back alive {restart_s:.1f} s, "
               f"down {down_s:.1f} s")
+    finally:
+        host_down(state, grace_s=5.0)
+
+
+@pytest.mark.integration
+def test_local_deploy_with_tls(tmp_path):
+    """The same local deployment on mutual TLS with the access-control list: everyone comes up,
+    seen by the operator's certificate; a client without one sees nothing."""
+    why = _security_available()
+    if why:
+        pytest.skip(why)
+    from shared.fleetfile import load_fleet
+    from shared.security import make_certs, tls_client
+
+    fleet_path = _local_fleet(tmp_path)
+    certs = make_certs(load_fleet(fleet_path), tmp_path / "certs")
+    state = tmp_path / "state"
+    try:
+        res = _fleet_cli("deploy", "up", str(fleet_path), "--state-dir", str(state), "--tls-dir", str(certs),
+                         "--ready-timeout", "60")
+        assert res.returncode == 0, res.stdout + res.stderr
+        assert "all 8 processes alive" in res.stdout
+        ep = "tls/" + tomllib.loads(fleet_path.read_text())["network"]["fleet_endpoint"].split("/", 1)[1]
+        seen = wait_alive(ep, [], 2.0, prefix="fleet/paper", tls=tls_client(certs, "operator"))
+        assert len(seen["alive"]) == 8, seen
+        plain = wait_alive(ep.replace("tls/", "tcp/"), [], 2.0, prefix="fleet/paper")
+        assert not plain["alive"]
+        assert oct((state / "certs" / "robot-1.key").stat().st_mode & 0o777) == "0o600"
     finally:
         host_down(state, grace_s=5.0)
 
