@@ -250,6 +250,11 @@ def test_local_deploy_up_status_restart_down(tmp_path):
         assert st["agent2"]["restarts"] == 1 and st["agent2"]["last_exit"] == -signal.SIGKILL
         assert all(e["alive"] for n, e in st.items() if "alive" in e), st
         pids = {n: read_pid(state / f"{n}.pid") for n in names}
+        # even with its supervisor gone (killed), `down` finds and stops every process by its pid file
+        sup = read_pid(state / "supervisor.pid")
+        os.kill(sup[0], signal.SIGKILL)
+        assert _wait(lambda: not pid_alive(*sup), 5)
+        assert all(pid_alive(*p) for p in pids.values())
 
         t0 = time.monotonic()
         res = _fleet_cli("deploy", "down", str(fleet_path), "--state-dir", str(state))
