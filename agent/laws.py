@@ -122,17 +122,21 @@ def baseline_command(ex, ey, s, c, s_0, c_0, v_r, omega_r, k1, k2, k3):
 # ---------------------------------------------------------------- avoidance (30) and limits
 
 
+MIN_CONTACT_D2_M2 = 1e-12  # ‖p_j - p_i‖² is floored at (1 µm)²: the push stays finite however close
+
+
 def avoidance_push(rel_x, rel_y, d_s):
     """Σ over robots within d_s of (p_j - p_i)/‖p_j - p_i‖² for one robot (arrays of its contacts).
 
-    A contact at exactly zero distance carries no direction and is skipped (never NaN)."""
+    A contact at exactly zero distance carries no direction and is skipped; closer than
+    1 µm the distance is floored (never Inf or NaN)."""
     rel_x = np.asarray(rel_x, dtype=float)
     rel_y = np.asarray(rel_y, dtype=float)
     d2 = rel_x * rel_x + rel_y * rel_y
     mask = (d2 <= d_s * d_s) & (d2 > 0.0)
     if not mask.any():
         return 0.0, 0.0
-    inv = 1.0 / d2[mask]
+    inv = 1.0 / np.maximum(d2[mask], MIN_CONTACT_D2_M2)
     return float(np.sum(rel_x[mask] * inv)), float(np.sum(rel_y[mask] * inv))
 
 

@@ -275,24 +275,24 @@ class Agent:
         return res.command, est
 
     def run_realtime(self, stop: threading.Event) -> None:
-        """Tick at rate_hz, aligned to sensing: a fresh sense/<self> triggers the tick once
-        0.75·dt have passed since the last one; without one the tick comes at 1.25·dt (and the
-        watchdog then decides). A gap over 1.5·dt is a deadline miss."""
+        """Tick at rate_hz on a fixed schedule (due_k = due_0 + k·dt), aligned to sensing:
+        the tick for due_k runs on the first fresh sense/<self> from due_k − dt/4 on, or at
+        due_k + dt/4 without one (the watchdog then decides). A tick later than due_k + dt/2
+        is a deadline miss; after one the schedule restarts from now (no burst to catch up)."""
         dt = self.fleet.dt_s
-        last = time.monotonic() - dt
-        last_sense_t = self.sense_t
+        due = time.monotonic()
         while not stop.is_set():
             now = time.monotonic()
-            ev = self.bus.next_event(max(0.0, min(0.05, last + 1.25 * dt - now)))
+            ev = self.bus.next_event(max(0.0, min(0.05, due + 0.25 * dt - now)))
             if ev is not None:
                 self._handle_events([ev] + self.bus.drain())
             now = time.monotonic()
-            fresh = self.sense_t > last_sense_t
-            if not ((fresh and now >= last + 0.75 * dt) or now >= last + 1.25 * dt):
+            fresh = self.sense_t >= due - 0.25 * dt  # sensing that arrived inside this tick's window
+            if not ((fresh and now >= due - 0.25 * dt) or now >= due + 0.25 * dt):
                 continue
-            missed = now - last > 1.5 * dt and self.stats.ticks > 0
+            missed = now > due + 0.5 * dt and self.stats.ticks > 0
             self.stats.deadline_misses += missed
-            last, last_sense_t = now, self.sense_t
+            due = now + dt if missed else due + dt
             t0 = time.perf_counter()
             cmd, est = self._realtime_command(now)
             self._send(cmd)
@@ -336,19 +336,20 @@ class Agent:
                 "max_tick_ms": 1e3 * self.stats.max_tick_s, "published_est": self.published_est, "rejected_messages": self.rejects.snapshot()}
 
     def run(self, stop: threading.Event) -> dict:
-        self.declare()
-        if not self.fetch_formation(stop):
-            if not stop.is_set():
-                log.error("robot %d: no formation from the leader", self.id)
+        try:
+            self.declare()
+            if not self.fetch_formation(stop):
+                if not stop.is_set():
+                    log.error("robot %d: no formation from the leader", self.id)
+                return self.summary()
+            if self.mode == "lockstep":
+                self.run_lockstep(stop)
+            else:
+                self.run_realtime(stop)
+            try:  # last words: tell the robot to stop
+                self.bus.put(self.keys.cmd(self.id), encode(self.core.zero(self.k, time.time(), "agent stopping")))
+            except Exception as err:
+                log.warning("robot %d: final zero command not sent: %s", self.id, err)
             return self.summary()
-        if self.mode == "lockstep":
-            self.run_lockstep(stop)
-        else:
-            self.run_realtime(stop)
-        try:  # last words: tell the robot to stop
-            self.bus.put(self.keys.cmd(self.id), encode(self.core.zero(self.k, time.time(), "agent stopping")))
-        except Exception:
-            pass
         finally:
-            self.driver.stop()
-        return self.summary()
+            self.driver.stop()  # the robot ends up commanded to zero whatever happened

@@ -71,6 +71,17 @@ def simulate(
 
 ModeOpt = typer.Option("realtime", "--mode", help="lockstep | realtime")
 EndpointOpt = typer.Option(None, "--fleet-endpoint", help="fleet network endpoint, e.g. tcp/127.0.0.1:7447")
+TlsDirOpt = typer.Option(None, "--tls-dir", help="certificates from `fleet deploy certs` (TLS with mutual auth)")
+IdentityOpt = typer.Option(None, "--identity", help="which certificate to present (robot-<id>, leader, bridge, ...)")
+
+
+def _tls(tls_dir: Optional[Path], identity: Optional[str]):
+    from deploy.processes import tls_for
+
+    try:
+        return tls_for(tls_dir, identity)
+    except ValueError as err:
+        raise typer.BadParameter(str(err), param_hint="--identity")
 
 
 def _mode(mode: str) -> str:
@@ -89,6 +100,8 @@ def agent(
     seed: int = typer.Option(0, "--seed"),
     stats: Optional[Path] = typer.Option(None, "--stats", help="write counters here at exit"),
     zenoh_mode: str = typer.Option("client", "--zenoh-mode", help="client | peer"),
+    tls_dir: Optional[Path] = TlsDirOpt,
+    identity: Optional[str] = IdentityOpt,
 ) -> None:
     """One follower's agent process."""
     from deploy.processes import run_agent_main
@@ -98,7 +111,8 @@ def agent(
         raise typer.BadParameter(f"robot {robot} is not a follower of fleet {f.name!r} (have {f.follower_ids})",
                                  param_hint="--robot")
     raise typer.Exit(run_agent_main(f, robot, mode=_mode(mode), fleet_endpoint=fleet_endpoint, initial=initial,
-                                    seed=seed, stats=stats, zenoh_mode=zenoh_mode))
+                                    seed=seed, stats=stats, zenoh_mode=zenoh_mode,
+                                    tls=_tls(tls_dir, identity or f"robot-{robot}" if tls_dir else None)))
 
 
 @app.command()
@@ -108,13 +122,15 @@ def leader(
     fleet_endpoint: Optional[str] = EndpointOpt,
     stats: Optional[Path] = typer.Option(None, "--stats"),
     zenoh_mode: str = typer.Option("client", "--zenoh-mode", help="client | peer"),
+    tls_dir: Optional[Path] = TlsDirOpt,
+    identity: Optional[str] = IdentityOpt,
 ) -> None:
     """The leader: broadcasts (v_r, ω_r, v_r') and owns the formation. Never its pose."""
     from deploy.processes import run_leader_main
 
     f = _load(fleet)
     raise typer.Exit(run_leader_main(f, mode=_mode(mode), fleet_endpoint=fleet_endpoint, stats=stats,
-                                     zenoh_mode=zenoh_mode))
+                                     zenoh_mode=zenoh_mode, tls=_tls(tls_dir, identity or "leader" if tls_dir else None)))
 
 
 @app.command()
@@ -128,13 +144,16 @@ def bridge(
     mocap_system: Optional[str] = typer.Option(None, "--mocap-system",
                                                help="live system via motioncapture: vicon, optitrack, qualisys, vrpn"),
     mocap_host: str = typer.Option("localhost", "--mocap-host"),
+    tls_dir: Optional[Path] = TlsDirOpt,
+    identity: Optional[str] = IdentityOpt,
 ) -> None:
     """The mocap bridge: world-frame poses in, per-robot relative sensing out."""
     from mocap_bridge.process import main
 
     _load(fleet)
     raise typer.Exit(main(fleet, mocap_endpoint, fleet_endpoint, replay, lockstep=lockstep, replay_speed=replay_speed,
-                          mocap_system=mocap_system, mocap_host=mocap_host))
+                          mocap_system=mocap_system, mocap_host=mocap_host,
+                          fleet_tls=_tls(tls_dir, identity or "bridge" if tls_dir else None)))
 
 
 def _parse_faults(occlude: list[str], swap: list[str]):
@@ -176,6 +195,8 @@ def world(
     publish_truth: bool = typer.Option(False, "--publish-truth", help="ground truth on the mocap network (recording)"),
     wait_for: Optional[str] = typer.Option(None, "--wait-for", help="comma-separated robots to wait for (default all)"),
     ready_timeout: float = typer.Option(120.0, "--ready-timeout"),
+    tls_dir: Optional[Path] = TlsDirOpt,
+    identity: Optional[str] = IdentityOpt,
 ) -> None:
     """The stand-in world: integrates every robot and emits VICON-style frames."""
     from deploy.processes import run_world_main
@@ -193,7 +214,8 @@ def world(
                         publish_truth=publish_truth, ready_timeout_s=ready_timeout,
                         wait_for=[int(x) for x in wait_for.split(",") if x] if wait_for is not None else None)
     raise typer.Exit(run_world_main(f, opts=opts, initial=initial, fleet_endpoint=fleet_endpoint,
-                                    mocap_endpoint=mocap_endpoint, truth_out=truth, stats=stats))
+                                    mocap_endpoint=mocap_endpoint, truth_out=truth, stats=stats,
+                                    tls=_tls(tls_dir, identity or "world" if tls_dir else None)))
 
 
 @app.command()
@@ -210,6 +232,7 @@ def run(
                                                  help="where the fleet network listens (tools join here)"),
     workdir: Optional[Path] = typer.Option(None, "--workdir", help="logs, pid and stats files (default: a temp dir)"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+    secure: bool = typer.Option(False, "--secure", help="fleet network on mutual TLS with the generated ACL"),
 ) -> None:
     """Run the whole fleet as separate processes on loopback (world, bridge, leader, agents)."""
     from deploy.harness import RunOptions, run_fleet
@@ -218,7 +241,7 @@ def run(
     f = _load(fleet)
     opts = RunOptions(mode=_mode(mode), duration_s=duration, seed=seed, initial_path=initial, summary_path=summary,
                       record_path=record, plots_dir=plots, fleet_endpoint=fleet_endpoint, workdir=workdir,
-                      progress=not quiet)
+                      progress=not quiet, secure=secure)
     del f
     import signal as _signal
 
@@ -237,6 +260,23 @@ def run(
         typer.echo(f"processes exited with errors: {bad}", err=True)
         raise typer.Exit(1)
     raise typer.Exit(130 if result.get("interrupted") else 0)
+
+
+@app.command("router")
+def router_cmd(
+    listen: list[str] = typer.Option(..., "--listen", help="endpoint to listen on (repeatable)"),
+    connect: list[str] = typer.Option([], "--connect", help="another router's endpoint (repeatable)"),
+    watch: str = typer.Option("fleet/**", "--watch", help="log liveliness changes under this key ('' = none)"),
+    tls_dir: Optional[Path] = typer.Option(None, "--tls-dir", help="listen on mutual TLS with these certificates"),
+    acl_fleet: Optional[Path] = typer.Option(None, "--acl-fleet", help="enforce this fleet file's access-control list"),
+) -> None:
+    """A standalone Zenoh router (one per network) where a deployed fleet's clients meet."""
+    from deploy.router import main as router_main
+
+    argv = [x for e in listen for x in ("--listen", e)] + [x for e in connect for x in ("--connect", e)]
+    argv += ["--watch", watch] + (["--tls-dir", str(tls_dir)] if tls_dir else [])
+    argv += ["--acl-fleet", str(acl_fleet)] if acl_fleet else []
+    raise typer.Exit(router_main(argv))
 
 
 @app.command()
@@ -259,10 +299,11 @@ def report(
     print_summary(result)
 
 
-from deploy import cli_deploy, cli_operator  # noqa: E402  (sub-commands live in their own modules)
+from deploy import cli_deploy, cli_operator, cli_security  # noqa: E402  (sub-commands in their own modules)
 
 cli_operator.register(app)
 cli_deploy.register(app)
+cli_security.register(cli_deploy.deploy_app)
 
 if __name__ == "__main__":
     app()

@@ -52,6 +52,7 @@ class RunOptions:
     world_args: list[str] = field(default_factory=list)  # extra `fleet world` flags (faults)
     late_agents: dict[int, float] = field(default_factory=dict)  # robot -> start delay after the others, s
     ready_timeout_s: float = 120.0
+    secure: bool = False  # fleet network on mutual TLS + the generated access-control list
 
 
 @dataclass
@@ -77,6 +78,12 @@ class Harness:
         self.work = Path(opts.workdir or tempfile.mkdtemp(prefix=f"fleet-{self.fleet.name}-"))
         self.work.mkdir(parents=True, exist_ok=True)
         self.fleet_ep = opts.fleet_endpoint or free_tcp_endpoint()
+        self.certs: Path | None = None
+        if opts.secure:
+            from shared.security import make_certs
+
+            self.fleet_ep = self.fleet_ep.replace("tcp/", "tls/", 1)
+            self.certs = make_certs(self.fleet, self.work / "certs")
         self.mocap_ep = opts.mocap_endpoint or free_tcp_endpoint()
         self.children: list[Child] = []
         self.formations: dict[int, Formation] = {}
@@ -95,6 +102,8 @@ class Harness:
     def _children(self, initial: Path) -> list[Child]:
         f, o, w = str(self.fleet_path), self.opts, self.work
         common = ["--fleet-endpoint", self.fleet_ep]
+        if self.certs is not None:  # each process presents its own identity (the CLI's default for the role)
+            common += ["--tls-dir", str(self.certs)]
         mode = ["--mode", o.mode]
         kids = [
             Child("world", _cli("world", f, *mode, *common, "--mocap-endpoint", self.mocap_ep, "--initial", str(initial),
@@ -130,7 +139,12 @@ class Harness:
 
         t_wall = time.monotonic()
         initial = self._initial_state()
-        fleet_router = open_bus(router(self.fleet_ep))
+        if self.certs is not None:
+            from shared.security import fleet_acl, tls_server
+
+            fleet_router = open_bus(router(self.fleet_ep, tls=tls_server(self.certs), access_control=fleet_acl(self.fleet)))
+        else:
+            fleet_router = open_bus(router(self.fleet_ep))
         mocap_router = open_bus(router(self.mocap_ep))
         interrupted = False
         try:

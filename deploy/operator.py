@@ -82,20 +82,8 @@ def fleet_session(fleet: FleetFile, endpoint: str | None, connect_timeout_s: flo
 
 
 def query_all(bus: Bus, key: str, payload: bytes = b"", timeout_s: float = 2.0) -> list[tuple[str, bytes]]:
-    """Every reply to a query, none consolidated away.
-
-    Bus.query on Zenoh uses the default consolidation, which keeps only the last reply per
-    key: the leader answers `formation/current` with two (pending, current) on one key."""
-    session = getattr(bus, "session", None)
-    if session is None:  # shared.bus.MemoryBus: every reply already
-        return bus.query(key, payload, timeout_s)
-    import zenoh
-
-    out = []
-    for reply in session.get(key, payload=payload, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
-        if reply.ok is not None:
-            out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
-    return out
+    """Every reply to a query (the leader answers `formation/current` with two on one key)."""
+    return bus.query(key, payload, timeout_s)
 
 
 # ---------------------------------------------------------------- formation

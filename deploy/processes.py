@@ -53,15 +53,26 @@ def _initial_entry(path: Path | None, robot: int) -> dict | None:
     return data.get("robots", {}).get(str(robot))
 
 
+def tls_for(tls_dir: Path | None, identity: str | None) -> dict | None:
+    """Mutual-TLS client settings for `identity` from a `fleet deploy certs` folder (None: plain TCP)."""
+    if tls_dir is None:
+        return None
+    from shared.security import tls_client
+
+    if not identity:
+        raise ValueError("--tls-dir needs --identity (the certificate to present)")
+    return tls_client(tls_dir, identity)
+
+
 def run_agent_main(fleet: FleetFile, robot: int, *, mode: str, fleet_endpoint: str | None, initial: Path | None,
-                   seed: int, stats: Path | None, zenoh_mode: str = "client") -> int:
+                   seed: int, stats: Path | None, zenoh_mode: str = "client", tls: dict | None = None) -> int:
     from agent.process import Agent
 
     setup_logging(f"agent{robot}")
     init_logging()
     stop = install_stop()
     fleet.robot(robot)  # KeyError -> caller reports
-    bus = open_bus(session_config(fleet, fleet_endpoint, mode=zenoh_mode))
+    bus = open_bus(session_config(fleet, fleet_endpoint, mode=zenoh_mode, tls=tls))
     try:
         agent = Agent(fleet, robot, bus, mode=mode, initial=_initial_entry(initial, robot), seed=seed)
         result = _profiled(f"agent{robot}", agent.run, stop)
@@ -72,13 +83,13 @@ def run_agent_main(fleet: FleetFile, robot: int, *, mode: str, fleet_endpoint: s
 
 
 def run_leader_main(fleet: FleetFile, *, mode: str, fleet_endpoint: str | None, stats: Path | None,
-                    zenoh_mode: str = "client") -> int:
+                    zenoh_mode: str = "client", tls: dict | None = None) -> int:
     from leader.process import Leader
 
     setup_logging("leader")
     init_logging()
     stop = install_stop()
-    bus = open_bus(session_config(fleet, fleet_endpoint, mode=zenoh_mode))
+    bus = open_bus(session_config(fleet, fleet_endpoint, mode=zenoh_mode, tls=tls))
     try:
         result = Leader(fleet, bus, mode=mode).run(stop)
     finally:
@@ -88,7 +99,7 @@ def run_leader_main(fleet: FleetFile, *, mode: str, fleet_endpoint: str | None, 
 
 
 def run_world_main(fleet: FleetFile, *, opts, initial: Path, fleet_endpoint: str | None, mocap_endpoint: str | None,
-                   truth_out: Path | None, stats: Path | None) -> int:
+                   truth_out: Path | None, stats: Path | None, tls: dict | None = None) -> int:
     from sim.world import World
 
     setup_logging("world")
@@ -96,7 +107,7 @@ def run_world_main(fleet: FleetFile, *, opts, initial: Path, fleet_endpoint: str
     stop = install_stop()
     robots = json.loads(Path(initial).read_text())["robots"]
     poses = {int(k): (float(v["x"]), float(v["y"]), float(v["theta"])) for k, v in robots.items()}
-    fleet_bus = open_bus(session_config(fleet, fleet_endpoint))
+    fleet_bus = open_bus(session_config(fleet, fleet_endpoint, tls=tls))
     mocap_bus = open_bus(session_config(fleet, mocap_endpoint, which="mocap"))
     ok = False
     try:

@@ -39,7 +39,7 @@ STATUS_PERIOD_S = 0.5
 
 def estop_state_key(keys: Keys) -> str:
     """Queryable of the leader: the latched estop state (an Estop message)."""
-    return f"{keys.estop}/state"
+    return keys.estop_state
 
 
 class Leader:

@@ -159,6 +159,7 @@ def main(
     jump_margin_m: float = 0.05,
     status_period_s: float = 1.0,
     stop: threading.Event | None = None,
+    fleet_tls: dict | None = None,
 ) -> int:
     """The `fleet bridge` command. Returns the exit code: 0 on a clean stop, 1 on a
     failure (e.g. cannot reach a router, unreadable recording), 2 on a bad fleet file.
@@ -204,7 +205,8 @@ def main(
             payloads = MotionCaptureSource(mocap_system, mocap_host, options=mocap_options,
                                            frame_rate_hz=fleet.mocap.frame_rate_hz, stop=source_stop).payloads()
         multicast = fleet.network.multicast
-        fleet_bus = open_bus(client(fleet_endpoint or fleet.network.fleet_endpoint, multicast=multicast))
+        fleet_bus = open_bus(client(fleet_endpoint or fleet.network.fleet_endpoint, multicast=multicast,
+                                    tls=fleet_tls))
         if payloads is None:
             mocap_bus = open_bus(client(mocap_endpoint or fleet.network.mocap_endpoint, multicast=multicast))
         else:

@@ -47,6 +47,11 @@ class Keys:
         return f"{self.prefix}/estop"
 
     @property
+    def estop_state(self) -> str:
+        """Queryable of the leader: the latched estop state (for late joiners and the CLI)."""
+        return f"{self.prefix}/estop/state"
+
+    @property
     def clock(self) -> str:
         """Lockstep only: the world's step counter."""
         return f"{self.prefix}/clock"

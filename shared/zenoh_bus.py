@@ -143,7 +143,9 @@ class ZenohBus(Bus):
 
     def query(self, key_expr: str, payload: bytes = b"", timeout_s: float = 1.0) -> list[tuple[str, bytes]]:
         out = []
-        for reply in self.session.get(key_expr, payload=payload, timeout=timeout_s):
+        # every reply, not one per key (the default consolidation keeps only the latest per key)
+        for reply in self.session.get(key_expr, payload=payload, timeout=timeout_s,
+                                      consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is not None:
                 out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
             else:

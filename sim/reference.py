@@ -192,7 +192,7 @@ class _Sim:
         dy = ym.take(self.pj, axis=1) - ym.take(self.pi, axis=1)
         d2 = dx * dx + dy * dy
         near = (d2 <= self.d_s * self.d_s) & (d2 > 0.0)
-        inv = near / np.where(near, d2, 1.0)
+        inv = near / np.where(near, np.maximum(d2, laws.MIN_CONTACT_D2_M2), 1.0)
         fx, fy = (dx * inv).ravel(), (dy * inv).ravel()
         size = self.S * self.n
         px = np.bincount(self.flat_i, fx, size) - np.bincount(self.flat_j, fx, size)

@@ -1,0 +1,197 @@
+"""Encryption and access control of the fleet network: certificates and the ACL.
+
+`make_certs(fleet, out_dir)` writes a CA and one certificate per identity (robot-<id>,
+leader, bridge, world, operator, router). The fleet network then runs on TLS with
+mutual authentication; the certificate's common name is the identity the router's
+access-control list (`fleet_acl`) grants rights to: each identity can do only its job.
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+from pathlib import Path
+
+from shared.fleetfile import LEADER_ID, FleetFile
+from shared.keys import Keys
+
+ROUTER = "router"
+SERVICE_IDENTITIES = ("leader", "bridge", "world", "operator", ROUTER)
+
+
+def robot_identity(robot_id: int) -> str:
+    return f"robot-{robot_id}"
+
+
+def identities(fleet: FleetFile) -> list[str]:
+    return [robot_identity(i) for i in fleet.follower_ids] + list(SERVICE_IDENTITIES)
+
+
+# ------------------------------------------------------------------ certificates
+
+
+def make_certs(fleet: FleetFile, out_dir: str | Path, hosts: tuple[str, ...] = ("127.0.0.1", "localhost"),
+               valid_days: int = 365) -> Path:
+    """CA + a key and certificate per identity, as PEM files `<identity>.pem` / `<identity>.key`."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    now = datetime.datetime.now(datetime.timezone.utc) - datetime.timedelta(minutes=5)
+    until = now + datetime.timedelta(days=valid_days)
+
+    def name(cn: str) -> x509.Name:
+        return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, f"fleet {fleet.name}"),
+                          x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+    def write_key(path: Path, key) -> None:
+        path.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                           serialization.NoEncryption()))
+        path.chmod(0o600)
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name = name(f"fleet-{fleet.name}-ca")
+    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
+          .serial_number(x509.random_serial_number()).not_valid_before(now).not_valid_after(until)
+          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                       content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                       key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+          .sign(ca_key, hashes.SHA256()))
+    (out / "ca.pem").write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    write_key(out / "ca.key", ca_key)
+
+    sans: list[x509.GeneralName] = []
+    for h in hosts:
+        try:
+            sans.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            sans.append(x509.DNSName(h))
+    for r in fleet.robots:  # a robot's own host, so its agent may listen too
+        if r.host not in hosts:
+            try:
+                sans.append(x509.IPAddress(ipaddress.ip_address(r.host)))
+            except ValueError:
+                sans.append(x509.DNSName(r.host))
+    for ident in identities(fleet):
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (x509.CertificateBuilder().subject_name(name(ident)).issuer_name(ca_name).public_key(key.public_key())
+                .serial_number(x509.random_serial_number()).not_valid_before(now).not_valid_after(until)
+                .add_extension(x509.SubjectAlternativeName(sans), critical=False)
+                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
+                                                      ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+                .sign(ca_key, hashes.SHA256()))
+        (out / f"{ident}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+        write_key(out / f"{ident}.key", key)
+    return out
+
+
+def tls_client(cert_dir: str | Path, identity: str) -> dict:
+    """transport/link/tls settings of a client holding `identity`'s certificate (mutual TLS)."""
+    d = Path(cert_dir).resolve()
+    return {"root_ca_certificate": str(d / "ca.pem"), "enable_mtls": True,
+            "connect_certificate": str(d / f"{identity}.pem"), "connect_private_key": str(d / f"{identity}.key")}
+
+
+def tls_server(cert_dir: str | Path, identity: str = ROUTER) -> dict:
+    d = Path(cert_dir).resolve()
+    return {"root_ca_certificate": str(d / "ca.pem"), "enable_mtls": True,
+            "listen_certificate": str(d / f"{identity}.pem"), "listen_private_key": str(d / f"{identity}.key")}
+
+
+# ------------------------------------------------------------------ access control
+
+_SUB = ["declare_subscriber"]
+_LIVE_WATCH = ["declare_liveliness_subscriber", "liveliness_query"]
+
+
+def _rules_for(fleet: FleetFile, ident: str) -> list[dict]:
+    """(flow, messages, keys) grants of one identity, as ACL rules (router's point of view:
+    ingress = from that identity into the router, egress = from the router to it)."""
+    k = Keys(fleet.name)
+    p = k.prefix
+    alive_all = f"{p}/alive/**"
+    grants: list[tuple[str, list[str], list[str]]] = []
+
+    def publishes(*keys: str) -> None:
+        grants.append(("ingress", ["put"], list(keys)))
+        # the router tells a publisher which subscribers exist (write-side filtering): without
+        # this, a publisher that started before its subscribers would never send to them
+        grants.append(("egress", ["declare_subscriber"], list(keys)))
+
+    def reads(*keys: str) -> None:
+        grants.append(("ingress", _SUB, list(keys)))
+        grants.append(("egress", ["put"], list(keys)))
+
+    def token(key: str) -> None:
+        grants.append(("ingress", ["liveliness_token"], [key]))
+
+    def watches_alive() -> None:
+        grants.append(("ingress", _LIVE_WATCH, [alive_all]))
+        grants.append(("egress", ["liveliness_token", "reply"], [alive_all]))
+
+    def asks(*keys: str) -> None:
+        grants.append(("ingress", ["query"], list(keys)))
+        grants.append(("egress", ["reply", "declare_queryable"], list(keys)))
+
+    def answers(*keys: str) -> None:
+        grants.append(("ingress", ["declare_queryable", "reply"], list(keys)))
+        grants.append(("egress", ["query"], list(keys)))
+
+    if ident.startswith("robot-"):
+        rid = int(ident.removeprefix("robot-"))
+        nbrs = [j for j in fleet.in_neighbours(rid) if j != LEADER_ID]
+        publishes(k.est(rid), k.cmd(rid), f"{k.status}/agent/{rid}")
+        reads(k.sense(rid), k.ref, k.formation, k.estop, *[k.est(j) for j in nbrs])
+        token(k.alive("agent", rid))
+        watches_alive()
+        asks(k.formation_current, k.estop_state)
+        robot = fleet.robot(rid)
+        if robot.driver == "ros2":  # Twists on the fleet network (no separate ros2_endpoint)
+            from agent.drivers import _ros2_settings, ros2_key
+
+            endpoint, domain = _ros2_settings(fleet)
+            if not endpoint:
+                publishes(ros2_key(fleet, rid, domain))
+                token(f"@ros2_lv/{domain}/**")
+    elif ident == "leader":
+        publishes(k.ref, k.cmd(LEADER_ID), k.formation, k.estop, f"{k.status}/leader")
+        reads(k.estop, k.clock)
+        answers(k.formation_current, k.formation_set, k.estop_state)
+        watches_alive()
+        token(k.alive("leader", LEADER_ID))
+    elif ident == "bridge":
+        publishes(k.sense("*"), f"{k.status}/bridge")
+        token(k.alive("bridge", 0))
+    elif ident == "world":
+        publishes(k.clock, f"{k.status}/world")
+        reads(k.cmd("*"))
+        token(k.alive("world", 0))
+        watches_alive()
+    elif ident == "operator":
+        publishes(k.estop)
+        reads(f"{k.status}/**", k.formation, k.estop)
+        asks(k.formation_current, k.formation_set, k.estop_state)
+        watches_alive()
+    rules = []
+    for n, (flow, messages, keys) in enumerate(grants):
+        rules.append({"id": f"{ident}-{n}", "messages": messages, "flows": [flow], "permission": "allow",
+                      "key_exprs": keys})
+    return rules
+
+
+def fleet_acl(fleet: FleetFile) -> dict:
+    """The router's access_control section, generated from the fleet file: default deny."""
+    rules, subjects, policies = [], [], []
+    for ident in identities(fleet):
+        if ident == ROUTER:
+            continue
+        r = _rules_for(fleet, ident)
+        rules.extend(r)
+        subjects.append({"id": f"subject-{ident}", "cert_common_names": [ident]})
+        policies.append({"id": f"policy-{ident}", "rules": [x["id"] for x in r], "subjects": [f"subject-{ident}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
