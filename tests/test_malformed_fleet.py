@@ -23,7 +23,8 @@ the fleet graph): e.g. one bad `ref` is counted once by each of the 5 agents, on
 and the bridge's status messages show the counts, then checks the run's final figures:
 every process's count per category equals the expectation, summary["rejected_messages"]
 (world + leader + agents) equals their sum, the formation stayed converged, no process
-died and no non-finite command reached the world.
+died, no non-finite command reached the world, and the final poses equal those of the
+in-process reference simulator (which saw no injection) to 1e-9 m: the flood changed nothing.
 
 Also here (fast): docs/invalid-fleet-files.md is what `fleet check` says today.
 """
@@ -217,6 +218,23 @@ def test_fleet_under_malformed_messages_keeps_converging_and_counts_every_reject
     world = json.loads((work / "world.json").read_text())
     assert world["nonfinite_cmds"] == 0
     assert all(world["cmd_counts"][str(r)] >= DURATION_S * fleet.rate_hz for r in [0] + fleet.follower_ids)
+    # not even a rounding error: the run equals the in-process reference simulator (no injection) to 1e-9 m
+    ref = _reference_final_poses(initial, DURATION_S, tmp_path / "reference.json")
+    worst = max(max(abs(a - b) for a, b in zip(summary["final_poses"][rid][:2], pose[:2]))
+                for rid, pose in ref["final_poses"].items())
+    print(f"  final poses vs the reference simulator: worst difference {worst:.1e} m")
+    assert worst < 1e-9
+
+
+def _reference_final_poses(initial: Path, duration_s: float, out: Path) -> dict:
+    from typer.testing import CliRunner
+
+    from deploy.cli import app
+
+    res = CliRunner().invoke(app, ["simulate", str(PAPER), "--duration", repr(duration_s), "--initial", str(initial),
+                                   "--summary", str(out), "--quiet"])
+    assert res.exit_code == 0, res.output
+    return json.loads(out.read_text())
 
 
 def _statuses_show(plan: Plan, status: dict[str, dict]) -> bool:
