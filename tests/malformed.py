@@ -215,6 +215,44 @@ def _with_raw_number(doc: dict, path: Path_, literal: str) -> bytes:
     return dumps(set_at(doc, path, marker)).replace(f'"{marker}"'.encode(), literal.encode())
 
 
+# ------------------------------------------------------------------ a fleet run with a witness
+
+FAST_CONNECT = {"connect/retry": {"period_init_ms": 20, "period_max_ms": 200, "period_increase_factor": 1.5}}
+
+
+def run_fleet_with_witness(fleet_path: Path, opts, witness) -> dict:
+    """`fleet run` (the harness, in this thread: it stops every child it started, by PID, in
+    its own `finally`) while `witness(stop)` runs in a helper thread: it opens its own Zenoh
+    sessions (clients of opts.fleet_endpoint / opts.mocap_endpoint, which retry until the
+    harness's routers listen), watches or injects, and returns once `stop` is set, which
+    happens when the run is over. Returns the summary; re-raises the witness's error."""
+    import threading
+
+    from deploy.harness import run_fleet
+
+    stop = threading.Event()
+    errors: list[BaseException] = []
+
+    def body() -> None:
+        try:
+            witness(stop)
+        except BaseException as err:
+            errors.append(err)
+
+    thread = threading.Thread(target=body, name="witness", daemon=True)
+    thread.start()
+    try:
+        summary, _ = run_fleet(fleet_path, opts)
+    finally:
+        stop.set()
+        thread.join(timeout=60)
+    if thread.is_alive():
+        raise AssertionError("the witness thread did not stop")
+    if errors:
+        raise errors[0]
+    return summary
+
+
 # ------------------------------------------------------------------ invalid fleet files
 
 VALID_FLEET = """\

@@ -34,12 +34,11 @@ from __future__ import annotations
 import collections
 import json
 import threading
-import time
 from pathlib import Path
 
 import pytest
 
-from deploy.harness import RunOptions, free_tcp_endpoint, run_fleet
+from deploy.harness import RunOptions, free_tcp_endpoint
 from shared.fleetfile import LEADER_ID, load_fleet
 from shared.keys import Keys
 from shared.messages import (Clock, Command, Estimate, Estop, Formation, FormationReply, FormationRequest, MocapFrame,
@@ -47,10 +46,9 @@ from shared.messages import (Clock, Command, Estimate, Estop, Formation, Formati
 from shared.zenoh_bus import client, open_bus
 
 from tests.helpers import PAPER, steady_initial, write_initial
-from tests.malformed import SAMPLES, malformed_payloads, render_invalid_fleet_doc
+from tests.malformed import FAST_CONNECT, SAMPLES, malformed_payloads, render_invalid_fleet_doc, run_fleet_with_witness
 
 DURATION_S = 60.0  # lockstep sim seconds (about 15-20 s of wall time here)
-_FAST_CONNECT = {"connect/retry": {"period_init_ms": 20, "period_max_ms": 200, "period_increase_factor": 1.5}}
 DOC = Path(__file__).resolve().parents[1] / "docs" / "invalid-fleet-files.md"
 
 
@@ -125,67 +123,55 @@ def test_fleet_under_malformed_messages_keeps_converging_and_counts_every_reject
     fleet_ep, mocap_ep = free_tcp_endpoint(), free_tcp_endpoint()
     while mocap_ep == fleet_ep:
         mocap_ep = free_tcp_endpoint()
-    result: dict = {}
-
-    def harness() -> None:
-        try:
-            opts = RunOptions(mode="lockstep", duration_s=DURATION_S, seed=2, initial_path=initial,
-                              fleet_endpoint=fleet_ep, mocap_endpoint=mocap_ep, progress=False,
-                              workdir=tmp_path / "work", summary_path=tmp_path / "summary.json", ready_timeout_s=60.0)
-            result["summary"], _ = run_fleet(PAPER, opts)
-        except BaseException as err:
-            result["error"] = err
-
-    thread = threading.Thread(target=harness, name="harness", daemon=True)
-    injector = mocap = None
     status: dict[str, dict] = {}
-    injected_at_step = None
     replies: list[FormationReply | None] = []
-    seen_ok = False
-    try:
-        thread.start()
-        injector = open_bus(client(fleet_ep, extra=_FAST_CONNECT))
-        injector.subscribe(keys.ref)
-        injector.subscribe(f"{keys.status}/**")
-        mocap = open_bus(client(mocap_ep, extra=_FAST_CONNECT))
-        deadline = time.monotonic() + 60.0 + DURATION_S + 60.0
-        while thread.is_alive() and time.monotonic() < deadline:
-            ev = injector.next_event(0.1)
-            for e in ([ev] if ev else []) + injector.drain():
-                if e.kind != "sample":
-                    continue
-                if e.key == keys.ref and injected_at_step is None:
-                    m = decode(Ref, e.payload)
-                    if isinstance(m, Ref) and m.step >= 1:  # the run has begun: every reader is subscribed
-                        injected_at_step = m.step
-                        for key, payload in plan.fleet_puts:
-                            injector.put(key, payload)
-                        for key, payload in plan.mocap_puts:
-                            mocap.put(key, payload)
-                        for payload in plan.queries:
-                            got = injector.query(keys.formation_set, payload, timeout_s=5.0)
-                            replies.append(decode(FormationReply, got[0][1]) if got else None)
-                elif e.key.startswith(f"{keys.status}/"):
-                    who = e.key.removeprefix(f"{keys.status}/").replace("/", "")
-                    try:
-                        status[who] = json.loads(e.payload)
-                    except ValueError:
-                        pass
-            if injected_at_step is not None and not seen_ok:
-                seen_ok = _statuses_show(plan, status)
-        thread.join(timeout=max(0.0, deadline - time.monotonic()))
-        assert not thread.is_alive(), "the harness did not finish in time"
-        for e in injector.drain():  # the bridge's last status comes as it stops
-            if e.kind == "sample" and e.key == f"{keys.status}/bridge":
-                status["bridge"] = json.loads(e.payload)
-    finally:
-        for bus in (mocap, injector):
-            if bus is not None:
+    seen = {"injected_at_step": None, "statuses_ok": False}
+
+    def witness(stop: threading.Event) -> None:
+        """From outside the fleet: inject once the run has begun, then watch the live statuses."""
+        buses = []
+        try:
+            injector = open_bus(client(fleet_ep, extra=FAST_CONNECT))
+            buses.append(injector)
+            injector.subscribe(keys.ref)
+            injector.subscribe(f"{keys.status}/**")
+            mocap = open_bus(client(mocap_ep, extra=FAST_CONNECT))
+            buses.append(mocap)
+            while True:
+                done = stop.is_set()  # one last drain: the bridge's final status comes as it stops
+                ev = injector.next_event(0.1)
+                for e in ([ev] if ev else []) + injector.drain():
+                    if e.kind != "sample":
+                        continue
+                    if e.key == keys.ref and seen["injected_at_step"] is None and not done:
+                        m = decode(Ref, e.payload)
+                        if isinstance(m, Ref) and m.step >= 1:  # the run has begun: every reader is subscribed
+                            seen["injected_at_step"] = m.step
+                            for key, payload in plan.fleet_puts:
+                                injector.put(key, payload)
+                            for key, payload in plan.mocap_puts:
+                                mocap.put(key, payload)
+                            for payload in plan.queries:
+                                got = injector.query(keys.formation_set, payload, timeout_s=5.0)
+                                replies.append(decode(FormationReply, got[0][1]) if got else None)
+                    elif e.key.startswith(f"{keys.status}/"):
+                        try:
+                            status[e.key.removeprefix(f"{keys.status}/").replace("/", "")] = json.loads(e.payload)
+                        except ValueError:
+                            pass
+                if seen["injected_at_step"] is not None and not seen["statuses_ok"]:
+                    seen["statuses_ok"] = _statuses_show(plan, status)
+                if done:
+                    break
+        finally:
+            for bus in reversed(buses):
                 bus.close()
-        thread.join(timeout=30)
-    if "error" in result:
-        raise result["error"]
-    summary = result["summary"]
+
+    opts = RunOptions(mode="lockstep", duration_s=DURATION_S, seed=2, initial_path=initial, fleet_endpoint=fleet_ep,
+                      mocap_endpoint=mocap_ep, progress=False, workdir=tmp_path / "work",
+                      summary_path=tmp_path / "summary.json", ready_timeout_s=60.0)
+    summary = run_fleet_with_witness(PAPER, opts, witness)
+    injected_at_step, seen_ok = seen["injected_at_step"], seen["statuses_ok"]
     work = tmp_path / "work"
 
     assert injected_at_step is not None, "the run never began"

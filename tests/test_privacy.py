@@ -61,7 +61,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.harness import RunOptions, free_tcp_endpoint, run_fleet
+from deploy.harness import RunOptions, free_tcp_endpoint
 from shared.fleetfile import load_fleet
 from shared.keys import Keys
 from shared.messages import Ref, decode
@@ -69,12 +69,12 @@ from shared.zenoh_bus import client, open_bus
 from sim.initial import draw_initial_state
 
 from tests.helpers import PAPER
+from tests.malformed import FAST_CONNECT, run_fleet_with_witness
 
 DURATION_S = 20.0
 SEED = 4
 MIN_SIGNIFICANT_DIGITS = 6
 PROBE_KEY_SUFFIX = "privacy-probe"
-_FAST_CONNECT = {"connect/retry": {"period_init_ms": 20, "period_max_ms": 200, "period_increase_factor": 1.5}}
 
 BINARY_ENCODINGS = {"f64le": "<f8", "f64be": ">f8", "f32le": "<f4", "f32be": ">f4"}
 TEXT_FORMS = ("repr", "f32", "f32as64") + tuple(f"g{d}" for d in range(MIN_SIGNIFICANT_DIGITS, 18))
@@ -342,88 +342,70 @@ def capture(tmp_path_factory) -> Capture:
     initial.write_text(state.to_json())
     probe_pose = tuple(map(float, state.poses[0]))
     probe = probe_payload(*probe_pose)
+    probe_key = f"{keys.prefix}/{PROBE_KEY_SUFFIX}"
     fleet_ep = free_tcp_endpoint()
     mocap_ep = free_tcp_endpoint()
     while mocap_ep == fleet_ep:
         mocap_ep = free_tcp_endpoint()
+    seen = {"fleet": [], "mocap": [], "tokens": set(), "ref_steps": [], "probe_seen": False}
+
+    def witness(stop: threading.Event) -> None:
+        """Independent sessions: a `**` subscriber of each router, and a prober on the fleet one."""
+        fleet_samples, mocap_samples, tokens, ref_steps = seen["fleet"], seen["mocap"], seen["tokens"], seen["ref_steps"]
+        buses = []
+        try:
+            sniffer = open_bus(client(fleet_ep, extra=FAST_CONNECT))
+            buses.append(sniffer)
+            sniffer.subscribe("**")
+            sniffer.watch_alive("**")
+            mocap = open_bus(client(mocap_ep, extra=FAST_CONNECT))
+            buses.append(mocap)
+            mocap.subscribe("**")
+            prober = open_bus(client(fleet_ep, extra=FAST_CONNECT))
+            buses.append(prober)
+            probes_sent, last_probe = 0, 0.0
+            while True:
+                done = stop.is_set()  # one last drain after the run is over
+                ev = sniffer.next_event(0.05)
+                for e in ([ev] if ev else []) + sniffer.drain():
+                    if e.kind == "sample":
+                        fleet_samples.append((e.key, e.payload))
+                        if getattr(e, "attachment", None):
+                            fleet_samples.append((f"{e.key} [attachment]", e.attachment))
+                        if e.key == keys.ref:
+                            m = decode(Ref, e.payload)
+                            if isinstance(m, Ref):
+                                ref_steps.append(m.step)
+                        elif e.key == probe_key and e.payload == probe:
+                            seen["probe_seen"] = True
+                    elif e.kind in ("alive", "gone"):
+                        tokens.add(e.key)
+                mocap_samples.extend((e.key, e.payload) for e in mocap.drain() if e.kind == "sample")
+                if done:
+                    break
+                # the probe goes out once the fleet is running (again after 1 s, 5 times at most, until seen)
+                if ref_steps and not seen["probe_seen"] and probes_sent < 5 and time.monotonic() - last_probe > 1.0:
+                    prober.put(probe_key, probe)
+                    probes_sent += 1
+                    last_probe = time.monotonic()
+        finally:
+            for bus in reversed(buses):
+                bus.close()
+
     tcpdump = Tcpdump(tmp / "fleet.pcap", [_port(fleet_ep), _port(mocap_ep)])
     tcpdump.start()
-
-    result: dict = {}
-
-    def harness() -> None:
-        try:
-            opts = RunOptions(mode="realtime", duration_s=DURATION_S, seed=SEED, initial_path=initial,
-                              fleet_endpoint=fleet_ep, mocap_endpoint=mocap_ep, progress=False, workdir=tmp / "work",
-                              summary_path=tmp / "summary.json", ready_timeout_s=60.0)
-            result["summary"], _ = run_fleet(PAPER, opts)
-        except BaseException as err:  # re-raised in the test's thread
-            result["error"] = err
-
-    thread = threading.Thread(target=harness, name="harness", daemon=True)
-    sniffer = prober = mocap = None
-    fleet_samples: list[tuple[str, bytes]] = []
-    mocap_samples: list[tuple[str, bytes]] = []
-    tokens: set[str] = set()
-    ref_steps: list[int] = []
-    probe_key = f"{keys.prefix}/{PROBE_KEY_SUFFIX}"
-    probe_seen = False
     try:
-        thread.start()
-        # independent sessions: clients of the two routers (they retry until the routers listen)
-        sniffer = open_bus(client(fleet_ep, extra=_FAST_CONNECT))
-        sniffer.subscribe("**")
-        sniffer.watch_alive("**")
-        mocap = open_bus(client(mocap_ep, extra=_FAST_CONNECT))
-        mocap.subscribe("**")
-        prober = open_bus(client(fleet_ep, extra=_FAST_CONNECT))
-        probes_sent = 0
-        last_probe = 0.0
-        deadline = time.monotonic() + 60.0 + DURATION_S + 60.0
-        while thread.is_alive() and time.monotonic() < deadline:
-            ev = sniffer.next_event(0.05)
-            for e in ([ev] if ev else []) + sniffer.drain():
-                if e.kind == "sample":
-                    fleet_samples.append((e.key, e.payload))
-                    if getattr(e, "attachment", None):
-                        fleet_samples.append((f"{e.key} [attachment]", e.attachment))
-                    if e.key == keys.ref:
-                        m = decode(Ref, e.payload)
-                        if isinstance(m, Ref):
-                            ref_steps.append(m.step)
-                    elif e.key == probe_key and e.payload == probe:
-                        probe_seen = True
-                elif e.kind in ("alive", "gone"):
-                    tokens.add(e.key)
-            for e in mocap.drain():
-                if e.kind == "sample":
-                    mocap_samples.append((e.key, e.payload))
-            # the probe goes out once the fleet is running (a few times at most, until seen)
-            if ref_steps and not probe_seen and probes_sent < 5 and time.monotonic() - last_probe > 1.0:
-                prober.put(probe_key, probe)
-                probes_sent += 1
-                last_probe = time.monotonic()
-        thread.join(timeout=max(0.0, deadline - time.monotonic()))
-        assert not thread.is_alive(), "the harness did not finish in time"
-        for e in sniffer.drain():
-            if e.kind == "sample":
-                fleet_samples.append((e.key, e.payload))
-        for e in mocap.drain():
-            if e.kind == "sample":
-                mocap_samples.append((e.key, e.payload))
+        opts = RunOptions(mode="realtime", duration_s=DURATION_S, seed=SEED, initial_path=initial,
+                          fleet_endpoint=fleet_ep, mocap_endpoint=mocap_ep, progress=False, workdir=tmp / "work",
+                          summary_path=tmp / "summary.json", ready_timeout_s=60.0)
+        summary = run_fleet_with_witness(PAPER, opts, witness)
     finally:
-        for bus in (prober, mocap, sniffer):
-            if bus is not None:
-                bus.close()
         tcpdump.stop()
-        thread.join(timeout=30)
-    if "error" in result:
-        raise result["error"]
-    assert probe_seen, "the probe published on the fleet network never reached the sniffer"
+    assert seen["probe_seen"], "the probe published on the fleet network never reached the sniffer"
     truth = np.load(tmp / "work" / "truth.npz")
-    return Capture(fleet_ep=fleet_ep, mocap_ep=mocap_ep, summary=result["summary"], poses=truth["poses"],
-                   probe_key=probe_key, probe=probe, probe_pose=probe_pose, fleet_samples=fleet_samples,
-                   tokens=tokens, mocap_samples=mocap_samples, ref_steps=ref_steps,
+    return Capture(fleet_ep=fleet_ep, mocap_ep=mocap_ep, summary=summary, poses=truth["poses"],
+                   probe_key=probe_key, probe=probe, probe_pose=probe_pose, fleet_samples=seen["fleet"],
+                   tokens=seen["tokens"], mocap_samples=seen["mocap"], ref_steps=seen["ref_steps"],
                    pcap=tcpdump.pcap if tcpdump.why_not is None else None, tcpdump_why_not=tcpdump.why_not,
                    tcpdump_dropped=tcpdump.dropped())
 
