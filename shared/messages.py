@@ -9,6 +9,7 @@ counts (see shared.rejects).
 from __future__ import annotations
 
 import math
+import re
 from typing import Annotated, Literal, TypeVar
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
@@ -172,10 +173,45 @@ class Rejected(str):
         return self.split(":", 1)[0]
 
 
+INT64 = 2**63
+_DIGITS_19 = re.compile(rb"[0-9]{19}")  # 2**63 has 19 digits
+
+
+def _big_int(value, loc: str) -> str | None:
+    """Where an integer beyond 64 bits sits in a decoded value (None if nowhere). JSON allows
+    4300-digit integers; a step of 10**400 would overflow the float arithmetic downstream."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        return loc if not -INT64 <= value < INT64 else None
+    if isinstance(value, Message):
+        for name in type(value).model_fields:
+            where = _big_int(getattr(value, name), f"{loc}.{name}" if loc else name)
+            if where:
+                return where
+    elif isinstance(value, dict):
+        for k, item in value.items():
+            where = _big_int(k, f"{loc}.[key]") or _big_int(item, f"{loc}.{k}")
+            if where:
+                return where
+    elif isinstance(value, (list, tuple)):
+        for n, item in enumerate(value):
+            where = _big_int(item, f"{loc}.{n}")
+            if where:
+                return where
+    return None
+
+
 def decode(model: type[M], payload: bytes | bytearray | memoryview) -> M | Rejected:
     """Parse and validate one payload; never raises for bad input."""
     try:
-        return model.model_validate_json(bytes(payload))
+        data = bytes(payload)
+        msg = model.model_validate_json(data)
+        if _DIGITS_19.search(data):  # only then can an integer exceed 64 bits (fast path: no walk)
+            where = _big_int(msg, "")
+            if where:
+                return Rejected(f"invalid: {where}: integer out of range (must fit in 64 bits)")
+        return msg
     except ValidationError as err:
         first = err.errors()[0]
         kind = first.get("type", "invalid")

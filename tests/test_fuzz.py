@@ -70,6 +70,7 @@ WRONG_TYPE = {
 HUGE_INTS = [2**63, 2**63 - 1, 2**64 + 1, -(2**63) - 1, 10**30, -10**30]
 # as JSON literals, up to 10,000 digits (Python itself refuses to print an int of > 4300 digits)
 HUGE_INT_LITERALS = [str(i) for i in HUGE_INTS] + ["1" + "0" * n for n in (400, 4299, 4300, 10_000)] + ["-" + "9" * 5000]
+BEYOND_INT64 = [s for s in HUGE_INT_LITERALS if len(s.lstrip("-")) > 19 or not -(2**63) <= int(s) < 2**63]
 
 
 def _kind(value) -> type:
@@ -118,9 +119,14 @@ def decoder_cases(model: type[Message]) -> st.SearchStrategy[tuple[str, bytes, f
         .map(lambda t: dumps(_add_key(doc, t[0][0], t[1], t[2]))).map(case("extra field", frozenset({"invalid"}))),
         st.sampled_from(leaves).flatmap(lambda p: WRONG_TYPE[_kind(get_at(doc, p))].map(lambda v: dumps(set_at(doc, p, v))))
         .map(case("wrong type", frozenset({"invalid"}))),
-        st.tuples(st.lists(st.sampled_from(ints or [("v",)]), min_size=1, max_size=2), st.sampled_from(HUGE_INT_LITERALS))
-        .map(lambda t: _raw(doc, t[0], t[1])).map(case("huge int")),
     ]
+    if ints:  # an integer beyond 64 bits is refused ("invalid"; beyond 4300 digits the JSON parser says "bad_json")
+        families += [
+            st.tuples(st.lists(st.sampled_from(ints), min_size=1, max_size=2), st.sampled_from(BEYOND_INT64))
+            .map(lambda t: _raw(doc, t[0], t[1])).map(case("int beyond 64 bits", frozenset({"invalid", "bad_json"}))),
+            st.tuples(st.sampled_from(ints), st.sampled_from([str(2**63 - 1), str(-(2**63)), "0", "-1"]))
+            .map(lambda t: _raw(doc, [t[0]], t[1])).map(case("int64 limits")),
+        ]
     if floats:  # Estop has no number
         families += [
             st.tuples(st.sampled_from(floats), st.sampled_from(NON_FINITE_VALUES))
@@ -193,7 +199,9 @@ def check_decode(model: type[Message], family: str, payload: bytes, expected: fr
     assert isinstance(result, model)
     again = decode(model, encode(result))
     assert again == result, (family, payload[:200], again)
-    assert _finite_everywhere(json.loads(encode(result)))
+    doc = json.loads(encode(result))
+    assert _finite_everywhere(doc)
+    assert all(-(2**63) <= v < 2**63 for _, v in walk(doc) if isinstance(v, int))
     return "accepted"
 
 
