@@ -202,6 +202,9 @@ def malformed_payloads(sample: Message) -> list[Bad]:
         ]
     if req is not None:  # FormationRequest has no required field
         out.append(Bad("invalid", f"missing {_dotted(req)}", dumps(delete_at(doc, req))))
+    ints = int_paths(doc)
+    if ints:  # e.g. a Clock whose step is a 401-digit number
+        out.append(Bad("invalid", f"{_dotted(ints[0])} = 10**400", _with_raw_number(doc, ints[0], "1" + "0" * 400)))
     return out
 
 

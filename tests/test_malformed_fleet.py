@@ -6,7 +6,7 @@ the converged formation (tests.helpers.steady_initial). Once the run has begun (
 `ref` is seen), an independent Zenoh client of each router injects, from outside the fleet,
 a fixed set of malformed payloads (tests.malformed.malformed_payloads: bad JSON, truncated,
 not UTF-8, empty, wrong schema version, NaN/Inf/1e999, extra field, wrong type, missing
-field, not an object) on:
+field, not an object, an integer of 401 digits) on:
 
     ref, est/<1..5>, sense/<1..5>, formation, estop, clock   (agents and leader read them)
     cmd/<0..5>                                             (the world reads them)
