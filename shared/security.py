@@ -119,9 +119,6 @@ def _rules_for(fleet: FleetFile, ident: str) -> list[dict]:
 
     def publishes(*keys: str) -> None:
         grants.append(("ingress", ["put"], list(keys)))
-        # the router tells a publisher which subscribers exist (write-side filtering): without
-        # this, a publisher that started before its subscribers would never send to them
-        grants.append(("egress", ["declare_subscriber"], list(keys)))
 
     def reads(*keys: str) -> None:
         grants.append(("ingress", _SUB, list(keys)))
@@ -136,7 +133,12 @@ def _rules_for(fleet: FleetFile, ident: str) -> list[dict]:
 
     def asks(*keys: str) -> None:
         grants.append(("ingress", ["query"], list(keys)))
-        grants.append(("egress", ["reply", "declare_queryable"], list(keys)))
+        grants.append(("egress", ["reply"], list(keys)))
+
+    # The router tells a client which subscribers and queryables exist (write-side filtering);
+    # denied, a publisher would stop sending once it learns of no subscriber (wildcard ones like
+    # cmd/* included). Subscriptions are metadata only: every identity may learn them.
+    grants.append(("egress", ["declare_subscriber", "declare_queryable"], [f"{p}/**"]))
 
     def answers(*keys: str) -> None:
         grants.append(("ingress", ["declare_queryable", "reply"], list(keys)))

@@ -59,6 +59,7 @@ class WorldOptions:
     publish_truth: bool = False
     wait_for: list[int] | None = None  # robots whose agents must be up before the run starts (default all)
     ready_timeout_s: float = 120.0
+    step_timeout_s: float = 60.0  # lockstep: a step that waits this long for commands ends the run (exit 1)
 
 
 class World:
@@ -77,13 +78,18 @@ class World:
         self.rejects = RejectCounter("world")
         self.alive: set[str] = set()
         self.frame_number = 0
-        self.times: list[float] = []
-        self.poses: list[np.ndarray] = []
+        # ground truth, preallocated (and touched) for the whole run: memory stays flat however long
+        n_rec = int(round(opts.duration_s * (fleet.rate_hz if opts.mode == "lockstep" else self._frame_rate()))) + 2
+        self._times = np.full(n_rec, np.nan)
+        self._poses = np.full((n_rec, len(self.ids), 3), np.nan)
+        self.n_rec = 0
         self.min_distance = float("inf")
-        self.latencies_ms: list[float] = []
+        self._lat = np.full(max(1000, int(opts.duration_s * fleet.rate_hz * len(fleet.follower_ids) * 1.2)), np.nan)
+        self.n_lat = 0
         self.cmd_counts = np.zeros(len(self.ids), dtype=int)
         self.nonfinite_cmds = 0
         self.t = 0.0
+        self.failed = False
 
     # ------------------------------------------------------------- frames
     def _frame(self, t_s: float, step: int | None) -> MocapFrame:
@@ -116,8 +122,10 @@ class World:
         self.mocap.put(self.keys.frames, encode(self._frame(t_s, step)))
 
     def _record(self, t_s: float, step: int) -> None:
-        self.times.append(t_s)
-        self.poses.append(self.state.copy())
+        if self.n_rec < len(self._times):
+            self._times[self.n_rec] = t_s
+            self._poses[self.n_rec] = self.state
+            self.n_rec += 1
         p = self.state[:, :2]
         d = p[:, None, :] - p[None, :, :]
         dist = np.sqrt((d * d).sum(-1))
@@ -161,7 +169,9 @@ class World:
                 if lockstep_step is None and m.sense_time_s is not None and m.robot != LEADER_ID and not m.reason:
                     # receive time of the command (wall clock), not the time of this drain
                     t_recv_wall = time.time() - (time.monotonic() - ev.t_s)
-                    self.latencies_ms.append(1e3 * (t_recv_wall - m.sense_time_s))
+                    if self.n_lat < len(self._lat):
+                        self._lat[self.n_lat] = 1e3 * (t_recv_wall - m.sense_time_s)
+                        self.n_lat += 1
 
     def _expected_tokens(self) -> set[str]:
         k = self.keys
@@ -205,6 +215,7 @@ class World:
             got: set[int] = set()
             wait_start = time.monotonic()
             ev = None
+            step_start = time.monotonic()
             while not stop.is_set():
                 self._drain(k, got, ev)
                 missing = [n for n in range(len(self.ids)) if n not in got and self._alive_robot(n)]
@@ -214,6 +225,11 @@ class World:
                 if ev is None and time.monotonic() - wait_start > 10:
                     log.warning("step %d: still waiting for cmd from %s", k, [self.ids[n] for n in missing])
                     wait_start = time.monotonic()
+                if time.monotonic() - step_start > self.opts.step_timeout_s:
+                    log.error("step %d: no cmd from %s for %.0f s: ending the run", k,
+                              [self.ids[n] for n in missing], self.opts.step_timeout_s)
+                    self.failed = True
+                    return
             if stop.is_set():
                 break
             for n in range(len(self.ids)):
@@ -279,14 +295,14 @@ class World:
         else:
             self.run_realtime(stop)
         self.run_wall_s = time.monotonic() - t0
-        return True
+        return not self.failed
 
     def truth_arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.array(self.times), np.array(self.poses)
+        return self._times[: self.n_rec].copy(), self._poses[: self.n_rec].copy()
 
     def summary(self) -> dict:
-        lat = np.array(self.latencies_ms)
-        out = {"role": "world", "steps": len(self.times), "min_distance_m": self.min_distance,
+        lat = self._lat[: self.n_lat]
+        out = {"role": "world", "steps": self.n_rec, "min_distance_m": self.min_distance,
                "sim_time_s": self.t, "run_wall_s": getattr(self, "run_wall_s", None),
                "cmd_counts": {str(r): int(c) for r, c in zip(self.ids, self.cmd_counts)},
                "nonfinite_cmds": self.nonfinite_cmds, "rejected_messages": self.rejects.snapshot()}

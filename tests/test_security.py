@@ -89,7 +89,6 @@ def test_forged_estimate_and_formation_are_dropped(secure_router):
                                               client("robot-3"), client("leader"))
     robot4.subscribe(KEYS.est(2))  # 4 senses 2 (edge 2 -> 4): allowed to read est/2
     robot3.subscribe(KEYS.formation)
-    robot4.token("probe/ready") if False else None
     # control first: the legitimate writers reach the victims (so silence below means dropped)
     deadline = time.monotonic() + 5.0
     got_est = got_form = False
