@@ -383,6 +383,7 @@ def _apply_ops(ops) -> tuple[str, dict]:
     return (done[0] if len(done) == 1 else f"{len(done)} mutations"), doc
 
 
+@pytest.mark.slow  # about 20-30 s (a whole fleet validated per example)
 def test_fleet_parser_survives_mutated_fleets():
     tally: collections.Counter = collections.Counter()
 
