@@ -144,6 +144,7 @@ def bridge(
     mocap_system: Optional[str] = typer.Option(None, "--mocap-system",
                                                help="live system via motioncapture: vicon, optitrack, qualisys, vrpn"),
     mocap_host: str = typer.Option("localhost", "--mocap-host"),
+    stats: Optional[Path] = typer.Option(None, "--stats", help="write counters here at exit"),
     tls_dir: Optional[Path] = TlsDirOpt,
     identity: Optional[str] = IdentityOpt,
 ) -> None:
@@ -153,7 +154,7 @@ def bridge(
     _load(fleet)
     raise typer.Exit(main(fleet, mocap_endpoint, fleet_endpoint, replay, lockstep=lockstep, replay_speed=replay_speed,
                           mocap_system=mocap_system, mocap_host=mocap_host,
-                          fleet_tls=_tls(tls_dir, identity or "bridge" if tls_dir else None)))
+                          fleet_tls=_tls(tls_dir, identity or "bridge" if tls_dir else None), stats_path=stats))
 
 
 def _parse_faults(occlude: list[str], swap: list[str]):

@@ -114,8 +114,8 @@ class Harness:
                                                           if i not in o.late_agents)] if o.late_agents else []),
                                 *o.world_args),
                   w / "world.log", w / "world.json"),
-            Child("bridge", _cli("bridge", f, *common, "--mocap-endpoint", self.mocap_ep,
-                                 *(["--lockstep"] if o.mode == "lockstep" else [])), w / "bridge.log", None),
+            Child("bridge", _cli("bridge", f, *common, "--mocap-endpoint", self.mocap_ep, "--stats", str(w / "bridge.json"),
+                                 *(["--lockstep"] if o.mode == "lockstep" else [])), w / "bridge.log", w / "bridge.json"),
             Child("leader", _cli("leader", f, *mode, *common, "--stats", str(w / "leader.json")),
                   w / "leader.log", w / "leader.json"),
         ]

@@ -160,6 +160,7 @@ def main(
     status_period_s: float = 1.0,
     stop: threading.Event | None = None,
     fleet_tls: dict | None = None,
+    stats_path: str | Path | None = None,
 ) -> int:
     """The `fleet bridge` command. Returns the exit code: 0 on a clean stop, 1 on a
     failure (e.g. cannot reach a router, unreadable recording), 2 on a bad fleet file.
@@ -233,6 +234,10 @@ def main(
         run_bridge(fleet, mocap_bus, fleet_bus, stop, lockstep, core=core, status_period_s=status_period_s,
                    ready=ready, until_idle=source_done if payloads is not None else None)
         log.info("bridge stopped: %d frames, rejects %s", core.frames, core.rejects.snapshot())
+        from shared.proc import write_json_atomic
+
+        write_json_atomic(stats_path, {"role": ROLE, "frames": core.frames,
+                                       "rejected_messages": core.rejects.snapshot()})
         return 0
     except Exception as err:
         log.error("bridge: %s", err)
