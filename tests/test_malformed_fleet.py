@@ -104,11 +104,10 @@ class Plan:
             self.expected[r]["wrong_robot"] += 1
 
     def total_fleet(self) -> dict[str, int]:
-        """What the harness sums into summary["rejected_messages"] (world, leader, agents)."""
+        """What the harness sums into summary["rejected_messages"] (every process, the bridge included)."""
         out: collections.Counter = collections.Counter()
         for proc, counts in self.expected.items():
-            if proc != "bridge":
-                out.update(counts)
+            out.update(counts)
         return dict(sorted(out.items()))
 
 
