@@ -19,20 +19,25 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=60.0, help="simulated seconds, paper scenario")
     ap.add_argument("--big", type=int, default=50, help="followers in the large fleet")
     ap.add_argument("--big-duration", type=float, default=20.0)
+    ap.add_argument("--modes", default="client,peer", help="Zenoh modes of the processes, side by side")
     args = ap.parse_args()
     rows = []
     paper = ROOT / "deploy" / "fleets" / "paper.toml"
-    s = run(paper, mode="lockstep", duration_s=args.duration, seed=1)
-    rows.append(("paper (5 followers)", s))
+    modes = args.modes.split(",")
+    for mode in modes:
+        s = run(paper, mode="lockstep", duration_s=args.duration, seed=1, zenoh_mode=mode)
+        rows.append(("paper (5 followers)", mode, s))
     with tempfile.TemporaryDirectory() as d:
         big = tree_fleet_file(args.big, Path(d))
-        s = run(big, mode="lockstep", duration_s=args.big_duration, seed=1)
-        rows.append((f"random tree ({args.big} followers)", s))
-    print(f"{'fleet':<28} {'sim s':>7} {'run wall s':>10} {'speed':>8} {'total wall s':>12}")
-    for name, s in rows:
+        for mode in modes:
+            s = run(big, mode="lockstep", duration_s=args.big_duration, seed=1, zenoh_mode=mode)
+            rows.append((f"random tree ({args.big} followers)", mode, s))
+    print(f"{'fleet':<28} {'zenoh':>6} {'sim s':>7} {'run wall s':>10} {'speed':>8} {'total wall s':>12} {'CPU s':>7}")
+    for name, mode, s in rows:
         w = s["_world"]
-        print(f"{name:<28} {w['sim_time_s']:>7.1f} {w['run_wall_s']:>10.2f} {s['speed_sim_s_per_wall_s']:>7.1f}x"
-              f" {s['wall_time_s']:>12.1f}")
+        cpu = sum(s.get("cpu_s", {}).values())
+        print(f"{name:<28} {mode:>6} {w['sim_time_s']:>7.1f} {w['run_wall_s']:>10.2f} "
+              f"{s['speed_sim_s_per_wall_s']:>7.1f}x {s['wall_time_s']:>12.1f} {cpu:>7.1f}")
 
 
 if __name__ == "__main__":

@@ -234,15 +234,19 @@ def run(
     workdir: Optional[Path] = typer.Option(None, "--workdir", help="logs, pid and stats files (default: a temp dir)"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
     secure: bool = typer.Option(False, "--secure", help="fleet network on mutual TLS with the generated ACL"),
+    zenoh_mode: str = typer.Option("client", "--zenoh-mode",
+                                   help="client (through the routers) | peer (direct links, loopback, not with --secure)"),
 ) -> None:
     """Run the whole fleet as separate processes on loopback (world, bridge, leader, agents)."""
     from deploy.harness import RunOptions, run_fleet
     from shared.summary import print_summary
 
     f = _load(fleet)
+    if zenoh_mode not in ("client", "peer"):
+        raise typer.BadParameter("must be 'client' or 'peer'", param_hint="--zenoh-mode")
     opts = RunOptions(mode=_mode(mode), duration_s=duration, seed=seed, initial_path=initial, summary_path=summary,
                       record_path=record, plots_dir=plots, fleet_endpoint=fleet_endpoint, workdir=workdir,
-                      progress=not quiet, secure=secure)
+                      progress=not quiet, secure=secure, zenoh_mode=zenoh_mode)
     del f
     import signal as _signal
 

@@ -53,6 +53,7 @@ class RunOptions:
     late_agents: dict[int, float] = field(default_factory=dict)  # robot -> start delay after the others, s
     ready_timeout_s: float = 120.0
     secure: bool = False  # fleet network on mutual TLS + the generated access-control list
+    zenoh_mode: str = "client"  # children: "client" (through the harness's routers) or "peer" (direct links)
 
 
 @dataclass
@@ -128,7 +129,7 @@ class Harness:
 
     def _start(self, child: Child) -> None:
         logf = open(child.log_path, "ab")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", FLEET_ZENOH_MODE=self.opts.zenoh_mode)
         child.proc = subprocess.Popen(child.argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                       env=env, start_new_session=True, cwd=str(Path(__file__).resolve().parents[1]))
         logf.close()

@@ -11,23 +11,14 @@ import numpy as np
 
 from shared.fleetfile import FleetFile
 from shared.proc import install_stop, setup_logging, write_json_atomic
-from shared.zenoh_bus import SessionConfig, client, init_logging, open_bus
+from shared.zenoh_bus import SessionConfig, fleet_session_config, init_logging, open_bus
 
 log = logging.getLogger("fleet")
 
 
 def session_config(fleet: FleetFile, endpoint: str | None, which: str = "fleet", mode: str = "client",
                    tls: dict | None = None) -> SessionConfig:
-    import os
-
-    ep = endpoint or (fleet.network.fleet_endpoint if which == "fleet" else fleet.network.mocap_endpoint)
-    mode = os.environ.get("FLEET_ZENOH_MODE", mode)
-    if mode == "peer":
-        return SessionConfig(mode="peer", connect=(ep,), listen=("tcp/127.0.0.1:0",), multicast=fleet.network.multicast,
-                             tls=tls)
-    if mode == "client":
-        return client(ep, multicast=fleet.network.multicast, tls=tls)
-    return SessionConfig(mode=mode, connect=(ep,), multicast=fleet.network.multicast, tls=tls)
+    return fleet_session_config(fleet, endpoint, which, mode, tls)
 
 
 def _profiled(name: str, fn, *args):

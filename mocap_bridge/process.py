@@ -176,7 +176,7 @@ def main(
     """
     from shared.bus import MemoryNetwork
     from shared.proc import setup_logging
-    from shared.zenoh_bus import client, init_logging, open_bus
+    from shared.zenoh_bus import fleet_session_config, init_logging, open_bus
 
     setup_logging(ROLE)
     try:
@@ -205,11 +205,9 @@ def main(
 
             payloads = MotionCaptureSource(mocap_system, mocap_host, options=mocap_options,
                                            frame_rate_hz=fleet.mocap.frame_rate_hz, stop=source_stop).payloads()
-        multicast = fleet.network.multicast
-        fleet_bus = open_bus(client(fleet_endpoint or fleet.network.fleet_endpoint, multicast=multicast,
-                                    tls=fleet_tls))
+        fleet_bus = open_bus(fleet_session_config(fleet, fleet_endpoint, "fleet", tls=fleet_tls))
         if payloads is None:
-            mocap_bus = open_bus(client(mocap_endpoint or fleet.network.mocap_endpoint, multicast=multicast))
+            mocap_bus = open_bus(fleet_session_config(fleet, mocap_endpoint, "mocap"))
         else:
             mocap_bus = MemoryNetwork().bus()  # frames stay inside this process
         core = BridgeCore(fleet, lockstep=lockstep, max_age_s=max_age_s, jump_margin_m=jump_margin_m,

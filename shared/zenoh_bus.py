@@ -63,6 +63,22 @@ def router(endpoint: str, **kw) -> SessionConfig:
     return SessionConfig(mode="router", listen=(endpoint,), **kw)
 
 
+def fleet_session_config(fleet, endpoint: str | None, which: str = "fleet", mode: str = "client",
+                         tls: dict | None = None) -> SessionConfig:
+    """How a fleet process joins one of its networks: `which` is "fleet" or "mocap"; the
+    endpoint defaults to the fleet file's. Mode "client" (through the router; the default),
+    or "peer" (direct links between processes, learnt through the router; loopback only:
+    each peer listens on 127.0.0.1). FLEET_ZENOH_MODE overrides the mode (the harness sets it)."""
+    import os
+
+    ep = endpoint or (fleet.network.fleet_endpoint if which == "fleet" else fleet.network.mocap_endpoint)
+    mode = os.environ.get("FLEET_ZENOH_MODE", mode)
+    multicast = fleet.network.multicast
+    if mode == "peer" and not tls:
+        return SessionConfig(mode="peer", connect=(ep,), listen=("tcp/127.0.0.1:0",), multicast=multicast)
+    return client(ep, multicast=multicast, tls=tls)
+
+
 class _ZHandle(Handle):
     def __init__(self, obj):
         self._obj = obj
