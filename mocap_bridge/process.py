@@ -68,7 +68,7 @@ def run_bridge(
     frames_key = keys.frames
     sense_keys = {i: keys.sense(i) for i in core.follower_ids}
     skey = status_key(fleet)
-    stats = {"received": 0, "dropped_stale": 0, "published": 0}
+    stats = {"received": 0, "dropped_stale": 0, "published": 0, "decimated": 0}
 
     sub = mocap_bus.subscribe(frames_key)
     token = fleet_bus.token(keys.alive(ROLE, 0))
@@ -85,13 +85,27 @@ def run_bridge(
         except Exception as err:  # a status must never stop the bridge
             log.warning("bridge status not sent: %s", err)
 
+    # Real time: every frame is ingested (ages, jump checks) but the sensing goes out at the
+    # control rate: on the first frame from each due time (due_k = due_0 + k/rate_hz, less half
+    # a frame for jitter). Agents tick on its arrival; nobody decodes frames it won't use.
+    dt_pub = 1.0 / fleet.rate_hz
+    half_frame = 0.5 / fleet.mocap.frame_rate_hz
+    next_pub = [-1e9]
+
     def process(frame: MocapFrame) -> None:
+        now = clock()
         try:
-            senses = core.ingest(frame, clock())
+            senses = core.ingest(frame, now)
         except Exception as err:  # a bug on one frame must not stop the loop
             log.exception("frame %d: internal error", frame.frame_number)
             counter.count("internal_error", repr(err), frames_key)
             return
+        if not lockstep:
+            if now < next_pub[0] - half_frame:
+                stats["decimated"] += 1
+                return
+            # on schedule; after a gap (no frames) the schedule restarts from now
+            next_pub[0] = next_pub[0] + dt_pub if now - next_pub[0] < dt_pub else now + dt_pub
         for s in senses:
             fleet_bus.put(sense_keys[s.robot], encode(s))
         stats["published"] += len(senses)
