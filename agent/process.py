@@ -75,6 +75,7 @@ class Agent:
         self.published_est = 0
         self.health = "starting"
         self._last_status = 0.0
+        self.used_neighbours: set[int] = set()  # group B: whose terms the last computed tick used
 
     # ------------------------------------------------------------ set-up
     def declare(self) -> None:
@@ -230,6 +231,8 @@ class Agent:
             self._handle_events([ev] + self.bus.drain())
             while (nbrs := self._lockstep_ready(self.k)) is not None:
                 k = self.k
+                if self.core.group == "B":
+                    self._track_neighbours(set(nbrs))
                 self._maybe_publish_a(k, computing=True)
                 t0 = time.perf_counter()
                 res = self.core.step(k, self.senses[k].time_s, self.senses[k], self.refs[k], nbrs, self.fleet.dt_s)
@@ -254,7 +257,8 @@ class Agent:
         sense, ref = self.sense, self.ref
         if core.formation is None:
             return core.zero(self.k, time.time(), "no formation yet"), None
-        if sense is None or now - self.sense_t + sense.age_s > fs.sense_timeout_s:
+        # this command is held for a tick: stop at the last tick before the sensing would pass its limit
+        if sense is None or now - self.sense_t + sense.age_s + self.fleet.dt_s > fs.sense_timeout_s:
             age = "never" if sense is None else f"{now - self.sense_t + sense.age_s:.3f} s"
             return core.zero(self.k, time.time(), f"stale sensing: {age}"), None
         if ref is None or now - self.ref_t > fs.ref_timeout_s:
@@ -267,6 +271,7 @@ class Agent:
                 got = self.est.get(nb.id)
                 if got and self._alive_agent(nb.id) and now - got[1] <= fs.neighbour_timeout_s:
                     nbrs[nb.id] = got[0]
+            self._track_neighbours(set(nbrs))
             if not nbrs:
                 return core.zero(self.k, time.time(), "no live neighbour: cannot reach the leader", sense.time_s), None
         # time_s: the sensing time (the state this tick acts on); dt: the control period
@@ -310,6 +315,18 @@ class Agent:
             self.k += 1
             self._maybe_status()
 
+    def _track_neighbours(self, used: set[int]) -> None:
+        """Say (log, and the status, sent at once) when a neighbour's terms are dropped or used again."""
+        if used == self.used_neighbours:
+            return
+        for j in sorted(self.used_neighbours - used):
+            why = "liveliness gone" if not self._alive_agent(j) else "estimate stale or not sensed"
+            log.warning("robot %d: neighbour %d lost (%s): its terms dropped", self.id, j, why)
+        for j in sorted(used - self.used_neighbours):
+            log.info("robot %d: neighbour %d used", self.id, j)
+        self.used_neighbours = used
+        self._last_status = -1e9
+
     # -------------------------------------------------------------- misc
     def _maybe_status(self) -> None:
         now = time.monotonic()
@@ -326,6 +343,7 @@ class Agent:
             "formation_version": core.formation.version if core.formation else None,
             "health": self.health, "estop": core.estop, "ticks": self.stats.ticks,
             "deadline_misses": self.stats.deadline_misses, "rejected": self.rejects.snapshot(),
+            "neighbours_used": sorted(self.used_neighbours),
         }
         self.bus.put(f"{self.keys.status}/agent/{self.id}", json.dumps(status).encode())
 

@@ -17,6 +17,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,6 +54,8 @@ class RunOptions:
     late_agents: dict[int, float] = field(default_factory=dict)  # robot -> start delay after the others, s
     ready_timeout_s: float = 120.0
     secure: bool = False  # fleet network on mutual TLS + the generated access-control list
+    # where the children dial the fleet network (e.g. a delay proxy in front of the router); default: the router
+    fleet_connect_endpoint: str | None = None
     zenoh_mode: str = "client"  # children: "client" (through the harness's routers) or "peer" (direct links)
 
 
@@ -64,6 +67,8 @@ class Child:
     stats_path: Path | None
     proc: subprocess.Popen | None = None
     returncode: int | None = None
+    expect_exit: bool = False  # killed on purpose (Harness.kill): its exit is not a crash
+    killed: list[int] = field(default_factory=list)  # exit codes of the instances Harness.kill ended
 
 
 def _cli(*args: str) -> list[str]:
@@ -89,6 +94,9 @@ class Harness:
         self.children: list[Child] = []
         self.formations: dict[int, Formation] = {}
         self.recorder = None
+        self._lock = threading.RLock()  # children vs. kill/restart from another thread
+        self._stopping = False
+        self._stop_requested = threading.Event()
 
     # -------------------------------------------------------------- set-up
     def _initial_state(self) -> Path:
@@ -102,7 +110,7 @@ class Harness:
 
     def _children(self, initial: Path) -> list[Child]:
         f, o, w = str(self.fleet_path), self.opts, self.work
-        common = ["--fleet-endpoint", self.fleet_ep]
+        common = ["--fleet-endpoint", o.fleet_connect_endpoint or self.fleet_ep]
         if self.certs is not None:  # each process presents its own identity (the CLI's default for the role)
             common += ["--tls-dir", str(self.certs)]
         mode = ["--mode", o.mode]
@@ -216,9 +224,11 @@ class Harness:
                             and time.monotonic() - started_at >= late[c.name]:
                         log.info("starting late joiner %s", c.name)
                         self._start(c)
-                if world.proc.poll() is not None:
+                if world.proc.poll() is not None or self._stop_requested.is_set():
                     break
-                crashed = [c for c in self.children[1:] if c.proc is not None and c.proc.poll() is not None]
+                with self._lock:
+                    crashed = [c for c in self.children[1:] if c.proc is not None and not c.expect_exit
+                               and c.proc.poll() is not None]
                 if crashed:
                     raise RuntimeError(f"{crashed[0].name} exited with code {crashed[0].proc.returncode}; "
                                        f"see {crashed[0].log_path}")
@@ -250,10 +260,58 @@ class Harness:
             if isinstance(f, Formation):
                 self.formations.setdefault(f.version, f)
 
+    # ------------------------------------------------- fault injection (tests)
+    def child(self, name: str) -> Child:
+        for c in self.children:
+            if c.name == name:
+                return c
+        raise KeyError(f"no child {name!r} (have {[c.name for c in self.children]})")
+
+    def pid(self, name: str) -> int | None:
+        c = self.child(name)
+        return None if c.proc is None else c.proc.pid
+
+    def kill(self, name: str, sig: int = signal.SIGKILL, timeout_s: float = 10.0) -> float:
+        """Send `sig` to one child (by its PID) on purpose and wait until it has exited; the run goes on
+        (its exit is not taken for a crash). Returns the monotonic time the signal was sent."""
+        with self._lock:
+            c = self.child(name)
+            if self._stopping or c.proc is None or c.proc.poll() is not None:
+                raise RuntimeError(f"{name} is not running")
+            c.expect_exit = True
+            t = time.monotonic()
+            c.proc.send_signal(sig)
+        code = c.proc.wait(timeout_s)
+        with self._lock:
+            c.killed.append(code)
+        log.info("%s (pid %d) killed by %s: exit code %s", name, c.proc.pid, signal.Signals(sig).name, code)
+        return t
+
+    def restart(self, name: str) -> float:
+        """Start a child that Harness.kill ended again, with the same command line (its log is appended to).
+        Returns the monotonic time it was started."""
+        with self._lock:
+            c = self.child(name)
+            if self._stopping:
+                raise RuntimeError("the run is ending")
+            if c.proc is None or c.proc.poll() is None or not c.expect_exit:
+                raise RuntimeError(f"{name} was not killed by Harness.kill")
+            t = time.monotonic()
+            self._start(c)
+            c.expect_exit = False
+        log.info("%s restarted (pid %d)", name, c.proc.pid)
+        return t
+
+    def request_stop(self) -> None:
+        """End the run early (as if the world had finished): the children are stopped, the summary made."""
+        self._stop_requested.set()
+
     def _stop_all(self) -> None:
         """SIGTERM every child we started (by PID), wait, SIGKILL what is left."""
         import psutil
 
+        with self._lock:
+            self._stopping = True  # no kill/restart from now on
         self.cpu_s = {}
         for c in self.children:
             try:
@@ -303,6 +361,9 @@ class Harness:
             "workdir": str(self.work),
             "fleet_endpoint": self.fleet_ep,
         }
+        killed = {c.name: c.killed for c in self.children if c.killed}
+        if killed:
+            extra["killed"] = killed  # exit codes of the instances ended on purpose (Harness.kill)
         world = stats.get("world", {})
         if world.get("run_wall_s"):
             extra["speed_sim_s_per_wall_s"] = world["sim_time_s"] / world["run_wall_s"]

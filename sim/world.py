@@ -95,14 +95,17 @@ class World:
     def _frame(self, t_s: float, step: int | None) -> MocapFrame:
         o = self.opts
         subjects = []
-        swap_pairs = [(s.a, s.b) for s in o.swaps if s.start_s <= t_s < s.start_s + s.frames / self._frame_rate()]
+        # fault schedules run on the run's own clock (sim seconds; realtime: seconds since the run began),
+        # not on the frame's stamp (wall-clock epoch time in realtime)
+        t_run = self.t
+        swap_pairs = [(s.a, s.b) for s in o.swaps if s.start_s <= t_run < s.start_s + s.frames / self._frame_rate()]
         swapped = {}
         for a, b in swap_pairs:
             swapped[a], swapped[b] = b, a
         for rid, name in zip(self.ids, self.names):
             src = swapped.get(rid, rid)
             x, y, th = self.state[self.index[src]]
-            occluded = any(oc.robot == rid and oc.start_s <= t_s < oc.start_s + oc.duration_s for oc in o.occlusions)
+            occluded = any(oc.robot == rid and oc.start_s <= t_run < oc.start_s + oc.duration_s for oc in o.occlusions)
             if o.dropout > 0 and self.rng.random() < o.dropout:
                 occluded = True
             if o.noise_mm > 0:
