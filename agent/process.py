@@ -280,24 +280,25 @@ class Agent:
         return res.command, est
 
     def run_realtime(self, stop: threading.Event) -> None:
-        """Tick at rate_hz on a fixed schedule (due_k = due_0 + k·dt), aligned to sensing:
-        the tick for due_k runs on the first fresh sense/<self> from due_k − dt/4 on, or at
-        due_k + dt/4 without one (the watchdog then decides). A tick later than due_k + dt/2
-        is a deadline miss; after one the schedule restarts from now (no burst to catch up)."""
+        """Tick at rate_hz, triggered by sensing: the bridge sends sense/<self> at the control
+        rate, and each fresh one runs a tick at once (so the command acts on the newest data),
+        unless it comes sooner than dt/2 after the last tick. Without one the tick comes at
+        1.25·dt, and the watchdog decides. A gap over 1.5·dt between ticks is a deadline miss."""
         dt = self.fleet.dt_s
-        due = time.monotonic()
+        last = time.monotonic() - dt
+        last_sense_t = self.sense_t
         while not stop.is_set():
             now = time.monotonic()
-            ev = self.bus.next_event(max(0.0, min(0.05, due + 0.25 * dt - now)))
+            ev = self.bus.next_event(max(0.0, min(0.05, last + 1.25 * dt - now)))
             if ev is not None:
                 self._handle_events([ev] + self.bus.drain())
             now = time.monotonic()
-            fresh = self.sense_t >= due - 0.25 * dt  # sensing that arrived inside this tick's window
-            if not ((fresh and now >= due - 0.25 * dt) or now >= due + 0.25 * dt):
+            fresh = self.sense_t > last_sense_t
+            if not ((fresh and now >= last + 0.5 * dt) or now >= last + 1.25 * dt):
                 continue
-            missed = now > due + 0.5 * dt and self.stats.ticks > 0
+            missed = now - last > 1.5 * dt and self.stats.ticks > 0
             self.stats.deadline_misses += missed
-            due = now + dt if missed else due + dt
+            last, last_sense_t = now, self.sense_t
             t0 = time.perf_counter()
             cmd, est = self._realtime_command(now)
             self._send(cmd)

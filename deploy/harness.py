@@ -347,6 +347,9 @@ class Harness:
             raise RuntimeError(f"the world wrote no ground truth; see {self.work / 'world.log'}")
         truth = np.load(truth_path)
         times, poses = truth["times"], truth["poses"]
+        if len(times) == 0:
+            raise RuntimeError(f"the world never started the run (not every process came up?); "
+                               f"see {self.work / 'world.log'}")
         stats = {c.name: json.loads(c.stats_path.read_text()) for c in self.children
                  if c.stats_path is not None and c.stats_path.exists()}
         rejected: dict[str, int] = {}
