@@ -223,7 +223,14 @@ def test_twist_stream_on_the_wire():
     try:
         sub = _Sub(ep, "**")
         bus = open_bus(client(ep))
-        time.sleep(0.3)  # the subscriber's declaration has reached the router
+        # readiness: the independent subscriber receives a probe from this session (bounded)
+        deadline, ready = time.monotonic() + 5.0, False
+        while not ready and time.monotonic() < deadline:
+            bus.put("probe/ready", b"1")
+            ready = sub.wait_for(1, 0.05)
+        assert ready, "the subscriber never saw the probe"
+        with sub.lock:
+            sub.samples.clear()
         d1, d2 = make_driver(fleet, 1, bus), make_driver(fleet, 2, bus)
         drivers = [d1, d2]
         k1, k2 = ros2_key(fleet, 1), ros2_key(fleet, 2)
@@ -249,8 +256,10 @@ def test_twist_stream_on_the_wire():
         d1.stop()
         d2.stop()
         t_stop = time.monotonic()
-        time.sleep(0.3)
         gone = sub.tokens("@ros2_lv/0/**")
+        deadline = time.monotonic() + 5.0  # the tokens' DELETE reaches the subscriber (bounded)
+        while any(zid in t for t in gone) and time.monotonic() < deadline:
+            gone = sub.tokens("@ros2_lv/0/**")
         assert not any(zid in t for t in gone), gone
     finally:
         for d in drivers:
