@@ -246,7 +246,7 @@ class Agent:
                 self.refs.pop(k, None)
                 for buf in self.ests.values():
                     buf.pop(k, None)
-                if self.core.group == "B":  # est[k+1]; only est[0] waits for the clock
+                if self.core.group == "B":  # est[k+1]; only est[0] waits for the start (ref[0])
                     self._publish_est(res.estimate_next)
                 waiting_since = time.monotonic()
             self._maybe_status()
