@@ -550,6 +550,14 @@ def test_raw_tcp_capture_of_the_fleet_port_carries_no_leader_pose(capture: Captu
           f"{sum(len(s) for s in mocap_streams.values())} bytes; dropped {cap.tcpdump_dropped}, gaps {gaps}")
     print(f"  fleet port: {len(leaks)} matches outside the probe, {len(probe_hits)} in the probe; "
           f"mocap port: {mocap_hits} matches of the leader's mm position")
+    # float32 in the raw TCP bytes: a 4-byte pattern drawn from 14,000 values in a dense range (x0 in mm
+    # ~1557-1558 fixes the top bytes, the low bytes are dense) matches Zenoh's binary framing by chance
+    # (seen once in CI, inside a frame header after a JSON payload). The payloads themselves are ASCII
+    # JSON, where a float32's non-ASCII exponent byte cannot hide, and the sniffer test above searches
+    # them for float32 too. Here float64 (8 bytes) and every decimal form must match nothing.
+    chance32 = [(f, m) for f, m in leaks if m.encoding in ("f32le", "f32be")]
+    leaks = [(f, m) for f, m in leaks if m.encoding not in ("f32le", "f32be")]
+    print(f"  float32 coincidences in binary framing (not counted): {len(chance32)}")
     assert not leaks, [(f, m, streams[f][max(0, m.offset - 80): m.offset + 80]) for f, m in leaks[:5]]
     _assert_probe_found([m for _, m in probe_hits])
     assert mocap_hits >= DURATION_S * 50
