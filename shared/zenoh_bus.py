@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
+import time
 from dataclasses import dataclass, field
 
 import zenoh
@@ -69,7 +71,6 @@ def fleet_session_config(fleet, endpoint: str | None, which: str = "fleet", mode
     endpoint defaults to the fleet file's. Mode "client" (through the router; the default),
     or "peer" (direct links between processes, learnt through the router; loopback only:
     each peer listens on 127.0.0.1). FLEET_ZENOH_MODE overrides the mode (the harness sets it)."""
-    import os
 
     ep = endpoint or (fleet.network.fleet_endpoint if which == "fleet" else fleet.network.mocap_endpoint)
     mode = os.environ.get("FLEET_ZENOH_MODE", mode)
@@ -102,21 +103,29 @@ class ZenohBus(Bus):
         self._publishers: dict[str, "zenoh.Publisher"] = {}
         self._handles: list[_ZHandle] = []
         self._closed = False
+        # FLEET_TRACE=DIR (diagnostics, bench/trace_lockstep.py): every put, receive (callback
+        # thread) and hand-over to the owner's loop, with monotonic ns, written to DIR at close
+        self._trace_dir = os.environ.get("FLEET_TRACE")
+        self.trace: list | None = [] if self._trace_dir else None
 
     # ------------------------------------------------------------------ data
     def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
         pub = self._publishers.get(key)
         if pub is None:
             pub = self._publishers[key] = self.session.declare_publisher(key)
+        if self.trace is not None:
+            self.trace.append((time.monotonic_ns(), "put", key))
         if attachment is None:
             pub.put(payload)
         else:
             pub.put(payload, attachment=attachment)
 
     def subscribe(self, key_expr: str) -> Handle:
-        q = self.events
+        q, trace = self.events, self.trace
 
         def on_sample(sample: "zenoh.Sample") -> None:
+            if trace is not None:
+                trace.append((time.monotonic_ns(), "recv", str(sample.key_expr)))
             if sample.kind == zenoh.SampleKind.PUT:
                 att = sample.attachment
                 q.put(Event("sample", str(sample.key_expr), sample.payload.to_bytes(),
@@ -168,6 +177,26 @@ class ZenohBus(Bus):
                 log.warning("query %s: error reply %s", key_expr, reply.err.payload.to_string())
         return out
 
+    def drain(self, max_events: int = 100_000) -> list[Event]:
+        out = super().drain(max_events)
+        if self.trace is not None and out:
+            t = time.monotonic_ns()
+            self.trace.extend((t, "take", ev.key) for ev in out)
+        return out
+
+    def next_event(self, timeout_s: float) -> Event | None:
+        ev = super().next_event(timeout_s)
+        if self.trace is not None and ev is not None:
+            self.trace.append((time.monotonic_ns(), "take", ev.key))
+        return ev
+
+    def _write_trace(self) -> None:
+        import sys
+
+        name = f"{os.getpid()}-{abs(hash(self.config.connect)) % 10**6}.json"
+        with open(os.path.join(self._trace_dir, name), "w") as f:
+            json.dump({"argv": sys.argv, "connect": list(self.config.connect), "events": self.trace}, f)
+
     # ---------------------------------------------------------------- life
     def _keep(self, obj) -> Handle:
         h = _ZHandle(obj)
@@ -187,6 +216,8 @@ class ZenohBus(Bus):
                 pass
         self._publishers.clear()
         self.session.close()
+        if self.trace is not None:
+            self._write_trace()
 
 
 def open_bus(config: SessionConfig) -> ZenohBus:
