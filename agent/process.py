@@ -140,7 +140,7 @@ class Agent:
             if m is None:
                 return
             if self.mode == "lockstep":
-                self.refs[m.step] = m
+                self._store_refs(m)
                 if m.step == 0:  # step 0 has begun: every agent is subscribed, est[0] may go out
                     self._started = True
                     self._maybe_publish_a(0)
@@ -168,6 +168,18 @@ class Agent:
             if m is not None and m.engaged != self.core.estop:
                 self.core.estop = m.engaged
                 log.warning("robot %d: estop %s", self.id, "ENGAGED" if m.engaged else "released")
+
+    def _store_refs(self, m: Ref) -> None:
+        """Lockstep: ref[step] and those sent ahead with it, for the steps not yet run (a later
+        message for a step supersedes an earlier one: the leader re-sends them on an estop)."""
+        if m.step >= self.k:
+            self.refs[m.step] = m
+        dt = self.fleet.dt_s
+        for j, (v_r, w_r, dv_r) in enumerate(m.ahead, 1):
+            step = m.step + j
+            if step >= self.k:  # already validated as part of m
+                self.refs[step] = Ref.model_construct(step=step, time_s=step * dt, v_r_mps=v_r, omega_r_radps=w_r,
+                                                      dv_r_mps2=dv_r, ahead=())
 
     def _send(self, cmd) -> None:
         """The command goes on cmd/<self> and to the robot's driver."""

@@ -40,6 +40,7 @@ def main() -> None:
     ap.add_argument("--zenoh-mode", default="client")
     args = ap.parse_args()
     trace_dir = Path(tempfile.mkdtemp(prefix="fleet-trace-"))
+    print("traces in", trace_dir)
     os.environ["FLEET_TRACE"] = str(trace_dir)
     s = run(Path(args.fleet), mode="lockstep", duration_s=args.duration, seed=1, zenoh_mode=args.zenoh_mode)
     print(f"speed {s['speed_sim_s_per_wall_s']:.2f}x real time (traced), CPU s {s.get('cpu_s')}")

@@ -53,6 +53,7 @@ class Leader:
         self.pending: Formation | None = None
         self.estop = False
         self.k = 0
+        self.sent_until = 0  # lockstep: ref and cmd/0 are out for every step before this
         self.ticks = 0
         self._last_announce = -1e9
         self._last_estop_repeat = -1e9
@@ -121,13 +122,18 @@ class Leader:
                 self.estop = m.engaged
                 log.warning("estop %s (from %s)", "ENGAGED" if m.engaged else "released", m.source)
                 self._echo_estop()
+                if self.mode == "lockstep" and self.sent_until > self.k:  # what was sent ahead is superseded
+                    until, self.sent_until = self.sent_until, self.k
+                    self._send_ahead(until)
         elif ev.kind == "alive" and self.pending is not None:
             self._announce(self.pending)  # a (late) agent is up: make sure it knows what is coming
         elif ev.kind == "sample" and ev.key == k.clock:
             m = decode_or_count(Clock, ev.payload, self.rejects, ev.key)
             if m is not None and m.step >= self.k:
                 self.k = m.step
-                self._tick(m.step, m.time_s)
+                self._activate_due()
+                self._send_ahead(m.step + 2 * m.every_steps)
+                self._periodic()
 
     def _echo_estop(self) -> None:
         """The latched estop on `estop` (source "leader"): at every change, and repeated while engaged."""
@@ -155,6 +161,26 @@ class Leader:
             self.bus.put(f"{self.keys.status}/leader", json.dumps(status).encode())
 
     # ----------------------------------------------------------------- tick
+    def _send_ahead(self, until: int) -> None:
+        """Lockstep: the reference and cmd/0 for steps [sent_until, until) in one message each
+        (the trajectory is known ahead; the world's clock comes every few steps). Receivers
+        keep the newest values for a step they have not yet used (an estop supersedes)."""
+        start = max(self.sent_until, self.k)
+        if until <= start:
+            return
+        dt = self.fleet.dt_s
+        pts = [(0.0, 0.0, 0.0) if self.estop else reference(self.fleet.leader, j * dt) for j in range(start, until)]
+        (v_r, w_r, dv_r), rest = pts[0], tuple(pts[1:])
+        t_s = start * dt
+        self.bus.put(self.keys.ref, encode(Ref(step=start, time_s=t_s, v_r_mps=v_r, omega_r_radps=w_r, dv_r_mps2=dv_r,
+                                               ahead=rest)))
+        self.bus.put(self.keys.cmd(LEADER_ID), encode(Command(
+            robot=LEADER_ID, step=start, time_s=t_s, v_mps=v_r, omega_radps=w_r, reason="estop" if self.estop else "",
+            ahead=tuple((v, w) for v, w, _ in rest))))
+        self.sent_until = until
+        self.ticks += until - start
+        self.rate.tick()
+
     def _tick(self, step: int, t_s: float) -> None:
         self._activate_due()
         v_r, w_r, dv_r = reference(self.fleet.leader, t_s)

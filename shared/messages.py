@@ -15,6 +15,7 @@ from typing import Annotated, Literal, TypeVar
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
 
 SCHEMA_VERSION = 1
+MAX_AHEAD = 1000  # steps a lockstep Ref or leader Command may carry ahead
 
 
 def _finite(x: float) -> float:
@@ -42,6 +43,10 @@ class Ref(Message):
     v_r_mps: Finite
     omega_r_radps: Finite
     dv_r_mps2: Finite = Field(description="v_r', time derivative of v_r")
+    ahead: tuple[tuple[Finite, Finite, Finite], ...] = Field(
+        (), max_length=MAX_AHEAD,
+        description="lockstep only: (v_r m/s, ω_r rad/s, v_r' m/s²) for steps step+1, step+2, …, sent ahead "
+                    "so that agents need not wait for the reference each step; empty in realtime")
 
 
 class Estimate(Message):
@@ -92,6 +97,10 @@ class Command(Message):
     omega_radps: Finite
     reason: str = Field("", description="why the command is zero, if a watchdog or estop fired")
     sense_time_s: Finite | None = Field(None, description="time_s of the sensing (mocap frame) it acted on")
+    ahead: tuple[tuple[Finite, Finite], ...] = Field(
+        (), max_length=MAX_AHEAD,
+        description="lockstep only, the leader's own robot: (v m/s, ω rad/s) for steps step+1, step+2, … "
+                    "(its motion is known ahead); empty otherwise")
 
 
 class Formation(Message):
@@ -124,10 +133,12 @@ class Estop(Message):
 
 
 class Clock(Message):
-    """Lockstep only: the world announces that step `step` has begun (fleet network)."""
+    """Lockstep only: the world announces that step `step` has begun (fleet network), every
+    `every_steps` steps; the leader sends its reference that far ahead and more."""
 
     step: int = Field(ge=0)
     time_s: Finite
+    every_steps: int = Field(1, ge=1, le=MAX_AHEAD // 2)
 
 
 # ----------------------------------------------------------------- mocap network

@@ -412,11 +412,9 @@ class Recorder:
         """log_time for a message arriving now: sim time (lockstep) or wall time (realtime)."""
         if self.mode == "realtime":
             return time.time_ns()
-        if self._clock_ns is not None:
-            return self._clock_ns
-        if self._truth_ns is not None:
-            return self._truth_ns
-        return 0
+        # the latest sim time seen: the world's clock comes every few steps, its truth every step
+        seen = [t for t in (self._clock_ns, self._truth_ns) if t is not None]
+        return max(seen) if seen else 0
 
     def set_time(self, time_s: float) -> None:
         """Lockstep: tell the recorder the current sim time (if no clock messages pass through it)."""

@@ -29,6 +29,8 @@ from sim.kinematics import arc_step
 
 log = logging.getLogger("world")
 
+CLOCK_EVERY_STEPS = 10  # lockstep: clock[k] goes out every this many steps (the leader sends ahead)
+
 
 @dataclass(frozen=True)
 class Occlusion:
@@ -87,6 +89,7 @@ class World:
         self._lat = np.full(max(1000, int(opts.duration_s * fleet.rate_hz * len(fleet.follower_ids) * 1.2)), np.nan)
         self.n_lat = 0
         self.cmd_counts = np.zeros(len(self.ids), dtype=int)
+        self.ahead: list[dict[int, tuple[float, float]]] = [{} for _ in self.ids]  # lockstep: step -> (v, ω)
         self.nonfinite_cmds = 0
         self.t = 0.0
         self.failed = False
@@ -164,17 +167,35 @@ class World:
                 if r is None:
                     continue
                 n, m = r
-                if lockstep_step is not None and m.step != lockstep_step:
+                self.cmd_counts[n] += 1
+                if lockstep_step is not None:
+                    # this step's command, and any sent ahead (the leader's) for the steps to come
+                    for j, (v, w) in enumerate(((m.v_mps, m.omega_radps), *m.ahead)):
+                        if m.step + j >= lockstep_step:
+                            self.ahead[n][m.step + j] = (v, w)
+                    vw = self.ahead[n].pop(lockstep_step, None)
+                    if vw is not None:
+                        self.v[n], self.w[n] = vw
+                        got.add(n)
                     continue
                 self.v[n], self.w[n], self.cmd_t[n] = m.v_mps, m.omega_radps, ev.t_s
-                self.cmd_counts[n] += 1
                 got.add(n)
-                if lockstep_step is None and m.sense_time_s is not None and m.robot != LEADER_ID and not m.reason:
+                if m.sense_time_s is not None and m.robot != LEADER_ID and not m.reason:
                     # receive time of the command (wall clock), not the time of this drain
                     t_recv_wall = time.time() - (time.monotonic() - ev.t_s)
                     if self.n_lat < len(self._lat):
                         self._lat[self.n_lat] = 1e3 * (t_recv_wall - m.sense_time_s)
                         self.n_lat += 1
+
+    def _sent_ahead(self, k: int) -> set[int]:
+        """Lockstep: the robots whose command for step k came ahead (the leader's), now applied."""
+        got = set()
+        for n, pending in enumerate(self.ahead):
+            vw = pending.pop(k, None)
+            if vw is not None:
+                self.v[n], self.w[n] = vw
+                got.add(n)
+        return got
 
     def _expected_tokens(self) -> set[str]:
         k = self.keys
@@ -214,8 +235,9 @@ class World:
         for k in range(steps):
             t = k * dt
             self._publish_frame(t, k)
-            self.bus.put(self.keys.clock, encode(Clock(step=k, time_s=t)))
-            got: set[int] = set()
+            if k % CLOCK_EVERY_STEPS == 0:
+                self.bus.put(self.keys.clock, encode(Clock(step=k, time_s=t, every_steps=CLOCK_EVERY_STEPS)))
+            got = self._sent_ahead(k)
             wait_start = time.monotonic()
             ev = None
             step_start = time.monotonic()
