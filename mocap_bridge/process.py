@@ -18,7 +18,7 @@ from typing import Callable
 
 from mocap_bridge.core import BridgeCore
 from shared.bus import Bus, Event
-from shared.fleetfile import FleetFile, FleetFileError, load_fleet
+from shared.fleetfile import LEADER_ID, FleetFile, FleetFileError, load_fleet
 from shared.keys import Keys
 from shared.messages import MocapFrame, encode
 from shared.rejects import RejectCounter, decode_or_count
@@ -106,7 +106,8 @@ def run_bridge(
                 return
             # on schedule; after a gap (no frames) the schedule restarts from now
             next_pub[0] = next_pub[0] + dt_pub if now - next_pub[0] < dt_pub else now + dt_pub
-        for s in senses:
+        # those sensing the leader (group A) first: in lockstep the others wait for their est[k]
+        for s in sorted(senses, key=lambda s: not any(nb.id == LEADER_ID for nb in s.neighbours)):
             fleet_bus.put(sense_keys[s.robot], encode(s))
         stats["published"] += len(senses)
         if on_frame is not None:

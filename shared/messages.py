@@ -8,23 +8,16 @@ counts (see shared.rejects).
 
 from __future__ import annotations
 
-import math
 import re
 from typing import Annotated, Literal, TypeVar
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 SCHEMA_VERSION = 1
 MAX_AHEAD = 1000  # steps a lockstep Ref or leader Command may carry ahead
 
 
-def _finite(x: float) -> float:
-    if not math.isfinite(x):
-        raise ValueError("number must be finite (no NaN/Inf)")
-    return x
-
-
-Finite = Annotated[float, AfterValidator(_finite)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]  # NaN/Inf (and overflow, 1e400) refused natively
 
 
 class Message(BaseModel):
