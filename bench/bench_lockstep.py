@@ -13,6 +13,8 @@ from pathlib import Path
 
 from _common import ROOT, run, tree_fleet_file
 
+from shared.fleetfile import load_fleet
+
 
 def main() -> None:
     ap = argparse.ArgumentParser()
@@ -27,6 +29,13 @@ def main() -> None:
     for mode in modes:
         s = run(paper, mode="lockstep", duration_s=args.duration, seed=1, zenoh_mode=mode)
         rows.append(("paper (5 followers)", mode, s))
+    # the marginal CPU of a step (all processes, the routers included), from a short and a long
+    # run side by side (start-up cancels), and the ceiling it sets on 2 cores at perfect overlap
+    short = run(paper, mode="lockstep", duration_s=min(10.0, args.duration / 2), seed=1, zenoh_mode=modes[0])
+    long_ = rows[0][2]
+    steps = (long_["_world"]["steps"] - short["_world"]["steps"])
+    cpu_ms = 1e3 * (sum(long_["cpu_s"].values()) - sum(short["cpu_s"].values())) / max(steps, 1)
+    dt = load_fleet(paper).dt_s
     with tempfile.TemporaryDirectory() as d:
         big = tree_fleet_file(args.big, Path(d))
         for mode in modes:
@@ -38,6 +47,9 @@ def main() -> None:
         cpu = sum(s.get("cpu_s", {}).values())
         print(f"{name:<28} {mode:>6} {w['sim_time_s']:>7.1f} {w['run_wall_s']:>10.2f} "
               f"{s['speed_sim_s_per_wall_s']:>7.1f}x {s['wall_time_s']:>12.1f} {cpu:>7.1f}")
+    print(f"paper scenario ({modes[0]}): {cpu_ms:.2f} ms of CPU per step over every process (marginal, from "
+          f"{steps} steps between a short and a long run); on 2 cores that alone caps the speed at "
+          f"{dt / (cpu_ms / 1e3 / 2):.1f}x even with perfect overlap. See bench/bench_chain.py for the hop floor.")
 
 
 if __name__ == "__main__":

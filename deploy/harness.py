@@ -360,7 +360,9 @@ class Harness:
             "rejected_messages": rejected,
             "exit_codes": {c.name: c.returncode for c in self.children},
             "interrupted": interrupted,
-            "cpu_s": getattr(self, "cpu_s", {}),
+            # a child that had exited by then (the world ends the run) reports its own
+            "cpu_s": {**{n: st["cpu_s"] for n, st in stats.items() if isinstance(st.get("cpu_s"), (int, float))},
+                      **getattr(self, "cpu_s", {})},
             "workdir": str(self.work),
             "fleet_endpoint": self.fleet_ep,
         }

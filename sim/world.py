@@ -330,7 +330,8 @@ class World:
         out = {"role": "world", "steps": self.n_rec, "min_distance_m": self.min_distance,
                "sim_time_s": self.t, "run_wall_s": getattr(self, "run_wall_s", None),
                "cmd_counts": {str(r): int(c) for r, c in zip(self.ids, self.cmd_counts)},
-               "nonfinite_cmds": self.nonfinite_cmds, "rejected_messages": self.rejects.snapshot()}
+               "nonfinite_cmds": self.nonfinite_cmds, "rejected_messages": self.rejects.snapshot(),
+               "cpu_s": round(time.process_time(), 3)}
         if lat.size:
             out["latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                  "n": int(lat.size)}
