@@ -235,7 +235,8 @@ def run(
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
     secure: bool = typer.Option(False, "--secure", help="fleet network on mutual TLS with the generated ACL"),
     zenoh_mode: str = typer.Option("client", "--zenoh-mode",
-                                   help="client (through the routers) | peer (direct links, loopback, not with --secure)"),
+                                   help="client (through the routers) | peer (direct links, loopback, not with "
+                                        "--secure; experimental: a 50-peer mesh once lost liveliness tokens)"),
 ) -> None:
     """Run the whole fleet as separate processes on loopback (world, bridge, leader, agents)."""
     from deploy.harness import RunOptions, run_fleet
