@@ -86,9 +86,9 @@ class Harness:
         self.fleet_ep = opts.fleet_endpoint or free_tcp_endpoint()
         self.certs: Path | None = None
         if opts.secure:
-            from shared.security import make_certs
+            from shared.security import make_certs, secure_endpoint
 
-            self.fleet_ep = self.fleet_ep.replace("tcp/", "tls/", 1)
+            self.fleet_ep = secure_endpoint(self.fleet_ep)  # tcp/ -> tls/, udp/ -> quic/
             self.certs = make_certs(self.fleet, self.work / "certs")
         self.mocap_ep = opts.mocap_endpoint or free_tcp_endpoint()
         self.children: list[Child] = []

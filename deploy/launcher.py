@@ -47,6 +47,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from shared.fleetfile import FleetFile, load_fleet
+from shared.security import secure_endpoint
 
 log = logging.getLogger("deploy")
 
@@ -166,7 +167,7 @@ def make_plan(fleet_path: str | Path, fleet: FleetFile | None = None, *, with_wo
     fep, mep = net.fleet_endpoint, net.mocap_endpoint
     sec: list[str] = []
     if tls:
-        fep = "tls/" + fep.split("/", 1)[1]
+        fep = secure_endpoint(fep)  # tcp/ -> tls/, udp/ -> quic/
         sec = ["--tls-dir", "certs"]
     common = ["--fleet-endpoint", fep, *sec]
     env = {"PYTHONUNBUFFERED": "1"}
@@ -993,7 +994,7 @@ class Launcher:
 
     def fleet_endpoint(self) -> str:
         ep = self.fleet.network.fleet_endpoint
-        return "tls/" + ep.split("/", 1)[1] if self.plan.tls else ep
+        return secure_endpoint(ep) if self.plan.tls else ep
 
     def wait(self, timeout_s: float, wait_from: str | None = None) -> dict:
         expected = self.plan.expected_tokens()

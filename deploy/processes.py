@@ -17,8 +17,8 @@ log = logging.getLogger("fleet")
 
 
 def session_config(fleet: FleetFile, endpoint: str | None, which: str = "fleet", mode: str = "client",
-                   tls: dict | None = None) -> SessionConfig:
-    return fleet_session_config(fleet, endpoint, which, mode, tls)
+                   tls: dict | None = None, realtime: bool = True) -> SessionConfig:
+    return fleet_session_config(fleet, endpoint, which, mode, tls, realtime=realtime)
 
 
 def _profiled(name: str, fn, *args):
@@ -63,7 +63,7 @@ def run_agent_main(fleet: FleetFile, robot: int, *, mode: str, fleet_endpoint: s
     init_logging()
     stop = install_stop()
     fleet.robot(robot)  # KeyError -> caller reports
-    bus = open_bus(session_config(fleet, fleet_endpoint, mode=zenoh_mode, tls=tls))
+    bus = open_bus(session_config(fleet, fleet_endpoint, mode=zenoh_mode, tls=tls, realtime=mode == "realtime"))
     try:
         agent = Agent(fleet, robot, bus, mode=mode, initial=_initial_entry(initial, robot), seed=seed)
         result = _profiled(f"agent{robot}", agent.run, stop)
@@ -80,7 +80,7 @@ def run_leader_main(fleet: FleetFile, *, mode: str, fleet_endpoint: str | None, 
     setup_logging("leader")
     init_logging()
     stop = install_stop()
-    bus = open_bus(session_config(fleet, fleet_endpoint, mode=zenoh_mode, tls=tls))
+    bus = open_bus(session_config(fleet, fleet_endpoint, mode=zenoh_mode, tls=tls, realtime=mode == "realtime"))
     try:
         result = Leader(fleet, bus, mode=mode).run(stop)
     finally:
@@ -98,7 +98,7 @@ def run_world_main(fleet: FleetFile, *, opts, initial: Path, fleet_endpoint: str
     stop = install_stop()
     robots = json.loads(Path(initial).read_text())["robots"]
     poses = {int(k): (float(v["x"]), float(v["y"]), float(v["theta"])) for k, v in robots.items()}
-    fleet_bus = open_bus(session_config(fleet, fleet_endpoint, tls=tls))
+    fleet_bus = open_bus(session_config(fleet, fleet_endpoint, tls=tls, realtime=opts.mode == "realtime"))
     mocap_bus = open_bus(session_config(fleet, mocap_endpoint, which="mocap"))
     ok = False
     try:

@@ -219,7 +219,7 @@ def main(
 
             payloads = MotionCaptureSource(mocap_system, mocap_host, options=mocap_options,
                                            frame_rate_hz=fleet.mocap.frame_rate_hz, stop=source_stop).payloads()
-        fleet_bus = open_bus(fleet_session_config(fleet, fleet_endpoint, "fleet", tls=fleet_tls))
+        fleet_bus = open_bus(fleet_session_config(fleet, fleet_endpoint, "fleet", tls=fleet_tls, realtime=not lockstep))
         if payloads is None:
             mocap_bus = open_bus(fleet_session_config(fleet, mocap_endpoint, "mocap"))
         else:

@@ -170,7 +170,11 @@ class Safety(_Model):
 class Network(_Model):
     """Where the two Zenoh networks live (flags override)."""
 
-    fleet_endpoint: str = "tcp/127.0.0.1:7447"
+    fleet_endpoint: str = Field(
+        "tcp/127.0.0.1:7447",
+        description="the fleet router's Zenoh endpoint. On a lossy radio link use udp/HOST:PORT: reliable UDP "
+                    "(QUIC) for declarations, liveliness and queries, datagrams for the control-rate streams "
+                    "(quic/ with --secure / TLS); tcp/ stalls for seconds under packet loss")
     mocap_endpoint: str = "tcp/127.0.0.1:7448"
     multicast: bool = False
 

@@ -27,6 +27,13 @@ def identities(fleet: FleetFile) -> list[str]:
     return [robot_identity(i) for i in fleet.follower_ids] + list(SERVICE_IDENTITIES)
 
 
+def secure_endpoint(endpoint: str) -> str:
+    """The TLS form of a fleet endpoint: tcp/ -> tls/, udp/ -> quic/ (QUIC: TLS over UDP, with
+    the same mixed reliability as a `udp/` link, see shared.zenoh_bus); others as they are."""
+    proto, sep, rest = endpoint.partition("/")
+    return {"tcp": "tls", "udp": "quic"}.get(proto, proto) + sep + rest
+
+
 # ------------------------------------------------------------------ certificates
 
 

@@ -1,8 +1,16 @@
 """The one module that opens Zenoh sessions.
 
 `open_bus(endpoint, ...)` gives a `Bus` (shared.bus) on a Zenoh session. Defaults
-follow ZENOH-NOTES.md: multicast scouting off, explicit TCP endpoints, callbacks
+follow ZENOH-NOTES.md: multicast scouting off, explicit endpoints, callbacks
 that only enqueue, the session always closed (a session left open never exits).
+
+Lossy links (a robots' radio): a `udp/` endpoint is Zenoh's reliable UDP link (QUIC without
+TLS; `quic/` is the same with TLS) with mixed reliability: declarations, liveliness, queries
+and every reliable sample ride one QUIC stream, in order, while samples published best-effort
+go as QUIC datagrams: a lost one is simply missed, never retransmitted late, and never holds
+up what follows. `SessionConfig.best_effort` names the keys published that way (the
+control-rate streams in realtime, `fleet_session_config`); over a `tcp/` or `tls/` link
+everything still travels the one TCP stream (where 20 % loss means seconds-long stalls).
 """
 
 from __future__ import annotations
@@ -16,9 +24,41 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from shared.bus import Bus, Event, Handle
+from shared.bus import Bus, Event, Handle, key_matches
+from shared.security import secure_endpoint  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
+
+# Control-rate streams of the fleet network: each sample supersedes the previous one a tick
+# later, so in realtime a lost one is better missed than retransmitted late (and holding up
+# the next). Lockstep needs every sample (the world waits for each cmd[k]): reliable there.
+CONTROL_STREAMS = ("fleet/*/sense/*", "fleet/*/ref", "fleet/*/est/*", "fleet/*/cmd/*", "fleet/*/status/**")
+
+# Link metadata added to a bare `udp/` or `quic/` endpoint (Zenoh 1.10, verified on the wire):
+# rel=1 makes `udp/` a reliable link (QUIC without TLS) instead of raw datagrams (plain Zenoh
+# UDP has no reliability: a lost declaration or close breaks the session for good); mixed_rel=1
+# pairs it with a datagram link for the best-effort samples. multistream=0: the default (auto)
+# opens a QUIC stream per priority, and then a new publisher's first samples overtake its key
+# declaration (sent on the control stream) and the router drops them ("Route data with unknown
+# scope"): up to all 50 of 50 fresh publishers' first puts lost, which stalls a lockstep run.
+# Both ends must use the same metadata (every session here is opened by this module).
+UDP_LINK_METADATA = "rel=1;mixed_rel=1;multistream=0"
+QUIC_LINK_METADATA = "mixed_rel=1;multistream=0"
+
+# keep-alives per lease: Zenoh's default 4 lets a best-effort datagram link that carries nothing
+# but keep-alives in one direction expire under 20 % loss (4 lost in a row, seen on the wire);
+# 10 per lease makes that ~1e-7 per lease period. Costs 10 tiny messages per second per link.
+KEEP_ALIVES_PER_LEASE = 10
+
+
+def link_endpoint(endpoint: str) -> str:
+    """The endpoint as Zenoh gets it: a bare `udp/` (`quic/`) one gets the mixed-reliability
+    metadata above; anything with metadata (`?...`) or of another protocol is left as it is."""
+    locator, hash_, config = endpoint.partition("#")  # proto/address[?metadata][#config]
+    meta = {"udp": UDP_LINK_METADATA, "quic": QUIC_LINK_METADATA}.get(locator.partition("/")[0])
+    if meta is None or "?" in locator:
+        return endpoint
+    return f"{locator}?{meta}{hash_}{config}"
 
 
 @dataclass(frozen=True)
@@ -32,6 +72,8 @@ class SessionConfig:
     lease_ms: int | None = 1000  # link lease: a silent cut is noticed after about this long
     tls: dict | None = None  # transport/link/tls settings (paths), see ZENOH-NOTES.md
     access_control: dict | None = None
+    # key expressions published best-effort, congestion control "drop" (see CONTROL_STREAMS)
+    best_effort: tuple[str, ...] = ()
     extra: dict = field(default_factory=dict)  # path -> JSON value, inserted verbatim
 
     def to_zenoh(self) -> "zenoh.Config":
@@ -40,13 +82,14 @@ class SessionConfig:
         cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
         if self.multicast:
             cfg.insert_json5("scouting/multicast/interface", json.dumps("lo"))
-        cfg.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-        cfg.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        cfg.insert_json5("connect/endpoints", json.dumps([link_endpoint(e) for e in self.connect]))
+        cfg.insert_json5("listen/endpoints", json.dumps([link_endpoint(e) for e in self.listen]))
         if self.mode == "client" and self.connect:
             # keep retrying while the router comes up instead of failing at open
             cfg.insert_json5("connect/timeout_ms", json.dumps(10000))
         if self.lease_ms:
             cfg.insert_json5("transport/link/tx/lease", json.dumps(self.lease_ms))
+            cfg.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVES_PER_LEASE))
         if self.tls:
             for k, v in self.tls.items():
                 cfg.insert_json5(f"transport/link/tls/{k}", json.dumps(v))
@@ -66,18 +109,22 @@ def router(endpoint: str, **kw) -> SessionConfig:
 
 
 def fleet_session_config(fleet, endpoint: str | None, which: str = "fleet", mode: str = "client",
-                         tls: dict | None = None) -> SessionConfig:
+                         tls: dict | None = None, realtime: bool = True) -> SessionConfig:
     """How a fleet process joins one of its networks: `which` is "fleet" or "mocap"; the
     endpoint defaults to the fleet file's. Mode "client" (through the router; the default),
     or "peer" (direct links between processes, learnt through the router; loopback only:
-    each peer listens on 127.0.0.1). FLEET_ZENOH_MODE overrides the mode (the harness sets it)."""
+    each peer listens on 127.0.0.1, with the endpoint's protocol). FLEET_ZENOH_MODE overrides
+    the mode (the harness sets it). `realtime`: the control-rate streams go best-effort on the
+    fleet network (CONTROL_STREAMS); lockstep (`realtime=False`) keeps every sample reliable."""
 
     ep = endpoint or (fleet.network.fleet_endpoint if which == "fleet" else fleet.network.mocap_endpoint)
     mode = os.environ.get("FLEET_ZENOH_MODE", mode)
     multicast = fleet.network.multicast
+    best_effort = CONTROL_STREAMS if which == "fleet" and realtime else ()
     if mode == "peer" and not tls:
-        return SessionConfig(mode="peer", connect=(ep,), listen=("tcp/127.0.0.1:0",), multicast=multicast)
-    return client(ep, multicast=multicast, tls=tls)
+        listen = ("udp/127.0.0.1:0",) if ep.startswith("udp/") else ("tcp/127.0.0.1:0",)
+        return SessionConfig(mode="peer", connect=(ep,), listen=listen, multicast=multicast, best_effort=best_effort)
+    return client(ep, multicast=multicast, tls=tls, best_effort=best_effort)
 
 
 class _ZHandle(Handle):
@@ -112,7 +159,12 @@ class ZenohBus(Bus):
     def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self._publishers[key] = self.session.declare_publisher(key)
+            if any(key_matches(expr, key) for expr in self.config.best_effort):
+                pub = self.session.declare_publisher(key, reliability=zenoh.Reliability.BEST_EFFORT,
+                                                     congestion_control=zenoh.CongestionControl.DROP)
+            else:
+                pub = self.session.declare_publisher(key)
+            self._publishers[key] = pub
         if self.trace is not None:
             self.trace.append((time.monotonic_ns(), "put", key))
         if attachment is None:
@@ -215,7 +267,11 @@ class ZenohBus(Bus):
             except Exception:
                 pass
         self._publishers.clear()
+        t0 = time.monotonic()
         self.session.close()
+        took = time.monotonic() - t0
+        if took > 1.0:  # e.g. a TCP link stalled by packet loss (the shutdown watchdog allows 5 s)
+            log.warning("session close took %.1f s", took)
         if self.trace is not None:
             self._write_trace()
 
