@@ -87,6 +87,10 @@ class World:
         self._lat = np.full(max(1000, int(opts.duration_s * fleet.rate_hz * len(fleet.follower_ids) * 1.2)), np.nan)
         self.n_lat = 0
         self.cmd_counts = np.zeros(len(self.ids), dtype=int)
+        # realtime, while the world steps: commands received, and those that were a watchdog's zero (a reason)
+        self.stepping = False
+        self.run_cmds = np.zeros(len(self.ids), dtype=int)
+        self.run_zero_cmds = np.zeros(len(self.ids), dtype=int)
         self.nonfinite_cmds = 0
         self.t = 0.0
         self.failed = False
@@ -168,6 +172,9 @@ class World:
                     continue
                 self.v[n], self.w[n], self.cmd_t[n] = m.v_mps, m.omega_radps, ev.t_s
                 self.cmd_counts[n] += 1
+                if self.stepping:
+                    self.run_cmds[n] += 1
+                    self.run_zero_cmds[n] += bool(m.reason)
                 got.add(n)
                 if lockstep_step is None and m.sense_time_s is not None and m.robot != LEADER_ID and not m.reason:
                     # receive time of the command (wall clock), not the time of this drain
@@ -251,6 +258,7 @@ class World:
         start = time.monotonic()
         next_t = start
         n_frames = int(round(self.opts.duration_s * rate))
+        self.stepping = True
         for f in range(n_frames):
             if stop.is_set():
                 break
@@ -270,6 +278,7 @@ class World:
             delay = next_t - time.monotonic()
             if delay > 0:
                 stop.wait(delay)
+        self.stepping = False
         self._progress(n_frames, n_frames, done=True)
 
     def _integrate(self, dt: float) -> None:
@@ -308,6 +317,8 @@ class World:
         out = {"role": "world", "steps": self.n_rec, "min_distance_m": self.min_distance,
                "sim_time_s": self.t, "run_wall_s": getattr(self, "run_wall_s", None),
                "cmd_counts": {str(r): int(c) for r, c in zip(self.ids, self.cmd_counts)},
+               "run_cmd_counts": {str(r): int(c) for r, c in zip(self.ids, self.run_cmds)},
+               "run_zero_cmd_counts": {str(r): int(c) for r, c in zip(self.ids, self.run_zero_cmds)},
                "nonfinite_cmds": self.nonfinite_cmds, "rejected_messages": self.rejects.snapshot()}
         if lat.size:
             out["latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
