@@ -6,9 +6,9 @@ Runs each fault scenario of tests/test_faults.py once (realtime paper fleet, own
 loss inside a network namespace of its own, which needs root, iproute2 and iptables) and prints
 its figures: kill -9 of a group-B follower, of the bridge and of the leader; an occlusion; an
 identity swap; 20 % packet loss; 100 ms delay through a proxy. A scenario whose figure is not met
-says FAIL (or XFAIL where the test expects it) with its numbers. `--variants` adds: 20 % loss on
-packets to the router only; the fleet network over UDP under 20 % loss; 100 ms of delay each way
-(vs the reference simulator with delay_s = 0.2).
+says FAIL (or XFAIL where the test expects it) with its numbers. `--variants` adds: the fleet network
+over TCP under the same 20 % loss (the contrast: it fails), and on packets to the router only; 100 ms
+of delay each way (vs the reference simulator with delay_s = 0.2).
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ SCENARIOS = {
 def variants(tmp: Path) -> None:
     ok, why = tf.netns_iptables_available()
     if ok:
-        tf.print_loss(tf.run_under_loss(tmp / "loss-to-router", proto="tcp", directions=("--dport",)))
-        tf.print_loss(tf.run_under_loss(tmp / "loss-udp", proto="udp"))
+        tf.print_loss(tf.run_under_loss(tmp / "loss-tcp", proto="tcp"))
+        tf.print_loss(tf.run_under_loss(tmp / "loss-tcp-to-router", proto="tcp", directions=("--dport",)))
     else:
         print(f"  loss variants skipped: {why}")
     tf.print_delay(tf.run_with_delay(tmp / "delay-both-ways", tf.DELAY_S, tf.DELAY_S))

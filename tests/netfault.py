@@ -90,16 +90,18 @@ class Namespace:
             raise NetFaultError(f"iptables {' '.join(args)} (in {self.name}): {r.stderr.strip()}")
         return r.stdout
 
-    def add_random_drop(self, port: int, probability: float, proto: str = "tcp",
+    def add_random_drop(self, port: int, probability: float, proto: str | tuple[str, ...] = ("tcp", "udp"),
                         directions: tuple[str, ...] = ("--dport", "--sport")) -> None:
-        """Drop each `proto` packet to (--dport) and from (--sport) `port` on the namespace's loopback
-        with `probability`. A rule without a target before each DROP counts every packet it sees
+        """Drop each packet of protocol(s) `proto` to (--dport) and from (--sport) `port` on the
+        namespace's loopback with `probability` (by default TCP and UDP alike: a lossy radio drops
+        whatever it carries). A rule without a target before each DROP counts every packet it sees
         (see `drop_counts`)."""
         p = f"{probability:.6f}"
-        for direction in directions:
-            match = ["INPUT", "-i", "lo", "-p", proto, direction, str(port)]
-            self.iptables("-A", *match)  # counts
-            self.iptables("-A", *match, "-m", "statistic", "--mode", "random", "--probability", p, "-j", "DROP")
+        for pr in (proto,) if isinstance(proto, str) else proto:
+            for direction in directions:
+                match = ["INPUT", "-i", "lo", "-p", pr, direction, str(port)]
+                self.iptables("-A", *match)  # counts
+                self.iptables("-A", *match, "-m", "statistic", "--mode", "random", "--probability", p, "-j", "DROP")
 
     def drop_counts(self) -> tuple[int, int]:
         """(packets seen, packets dropped) by the rules of `add_random_drop` (both directions)."""

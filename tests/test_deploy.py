@@ -73,7 +73,7 @@ def test_plan_places_processes_and_routers():
     assert set(by) == {"router-fleet", "bridge", "leader", "agent1", "agent2", "agent3", "agent4"}
     assert "router-mocap" not in by  # the bridge reads the VICON itself: no mocap network
     assert by["router-fleet"].host == by["leader"].host == "10.42.0.1"
-    assert by["router-fleet"].args[-3:] == ["tcp/10.42.0.1:7447", "--watch", "fleet/mixed_ros2/alive/**"]
+    assert by["router-fleet"].args[-3:] == ["udp/10.42.0.1:7447", "--watch", "fleet/mixed_ros2/alive/**"]
     assert [by[f"agent{i}"].host for i in (1, 2, 3, 4)] == ["10.42.0.11", "10.42.0.12", "10.42.0.13", "10.42.0.14"]
     assert "--mocap-system" in by["bridge"].args and "vicon" in by["bridge"].args
     assert plan.hosts()[0] == "10.42.0.1"  # the router's host starts first
@@ -109,7 +109,7 @@ def test_systemd_unit_rendering():
     unit = render_unit(plan.fleet, agent, python="python3", workdir="%h/fleet/mixed_ros2", fleet_file="fleet.toml")
     lines = dict(ln.split("=", 1) for ln in unit.splitlines() if "=" in ln)
     assert lines["ExecStart"] == ("/usr/bin/env python3 -m deploy.cli agent fleet.toml --robot 2 --mode realtime "
-                                  "--fleet-endpoint tcp/10.42.0.1:7447")
+                                  "--fleet-endpoint udp/10.42.0.1:7447")
     assert lines["Restart"] == "always" and lines["WorkingDirectory"] == "%h/fleet/mixed_ros2"
     assert lines["EnvironmentFile"] == "%h/fleet/mixed_ros2/agent2.env"
     world = next(p for p in make_plan(MIXED_ROS2, with_world=True).procs if p.name == "world")
@@ -193,9 +193,9 @@ def test_dry_run_with_tls_gives_each_host_only_its_own_keys(tmp_path):
     assert ["ssh", "-o", "BatchMode=yes", "-o", "ConnectTimeout=10", "ubuntu@10.42.0.11",
             "chmod 600 fleet/mixed_ros2/certs/robot-1.key"] in cmds
     unit = (tmp_path / "state" / "rendered" / "10.42.0.11" / "fleet-mixed_ros2-agent1.service").read_text()
-    assert "--fleet-endpoint tls/10.42.0.1:7447 --tls-dir certs" in unit
+    assert "--fleet-endpoint quic/10.42.0.1:7447 --tls-dir certs" in unit  # udp/ with TLS
     router = (tmp_path / "state" / "rendered" / "10.42.0.1" / "fleet-mixed_ros2-router-fleet.service").read_text()
-    assert "--listen tls/10.42.0.1:7447" in router and "--acl-fleet fleet.toml" in router
+    assert "--listen quic/10.42.0.1:7447" in router and "--acl-fleet fleet.toml" in router
 
 
 # ============================================================ local target
@@ -353,7 +353,7 @@ active = "wedge"
 4 = [-0.8, -0.8]
 
 [network]
-fleet_endpoint = "tcp/{base}:7447"
+fleet_endpoint = "{proto}/{base}:7447"
 mocap_endpoint = "tcp/{base}:7448"
 
 [deploy]
@@ -402,14 +402,15 @@ class _Observer:
 
 
 @pytest.mark.integration
-def test_deploy_on_network_namespaces(tmp_path):
+@pytest.mark.parametrize("proto", ["tcp", "udp"])  # udp: the fleet network on reliable UDP + datagrams (radio)
+def test_deploy_on_network_namespaces(tmp_path, proto):
     ok, why = netns_available()
     if not ok:
         print(f"SKIPPED: network namespaces unavailable: {why}")
         pytest.skip(f"network namespaces unavailable: {why}")
     addr = {"base": "10.213.0.1", "r1": "10.213.0.11", "r2": "10.213.0.12", "r3": "10.213.0.13", "obs": "10.213.0.100"}
     fleet_path = tmp_path / "netlab.toml"
-    fleet_path.write_text(LAB_FLEET.format(**addr))
+    fleet_path.write_text(LAB_FLEET.format(proto=proto, **addr))
     lab = NetnsLab(addr)
     lau = obs = None
     try:
@@ -425,7 +426,7 @@ def test_deploy_on_network_namespaces(tmp_path):
         lau.up()
         # readiness from another host (the observer's namespace), through `ip netns exec`
         ready = lau.wait(60, wait_from=addr["obs"])
-        assert not ready["missing"], ready
+        assert not ready["missing"], json.dumps(ready)
         up_to_alive = time.time() - t_up
         # every process runs in its host's namespace
         st = lau.status()
@@ -473,7 +474,7 @@ def test_deploy_on_network_namespaces(tmp_path):
         assert all(not e["running"] for e in lau.status().values())
         left = [p for p in lab.pids() if p != obs.proc.pid]  # `ip netns exec` execs: the observer is one pid
         assert not left, f"still running in the lab: {left}"
-        print(f"netns: {len(plan.procs)} processes on {len(plan.hosts())} hosts: up -> all alive (seen from another "
+        print(f"netns ({ep}): {len(plan.procs)} processes on {len(plan.hosts())} hosts: up -> all alive (seen from another "
               f"namespace) {up_to_alive:.1f} s; cmd rates {sorted((k, round(v, 1)) for k, v in rates.items())}; "
               f"crashed agent back {restart_s:.1f} s; down -> all tokens gone {down_s:.1f} s")
     finally:

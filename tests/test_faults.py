@@ -16,10 +16,12 @@ Times are those of this process's monotonic clock at which the sample reached th
 (Event.t_s); a kill is timed when its signal is sent. Readiness: every role's liveliness token, the
 world's first status (it steps), a command from every follower; never a sleep.
 
-Loss and delay need more than loopback: 20 % loss is iptables random DROP on the fleet router's
-port, inside a network namespace of our own that runs the whole fleet (`fleet run` under `ip netns
-exec`); 100 ms of delay is a user-space TCP proxy (tests.netfault) between the clients and the
-fleet router. Where namespaces or iptables cannot be made, that test is skipped, saying why.
+Loss and delay need more than loopback: 20 % loss is iptables random DROP of TCP and UDP packets on
+the fleet router's port, inside a network namespace of our own that runs the whole fleet (`fleet run`
+under `ip netns exec`), with the fleet network on a `udp/` endpoint (reliable UDP with mixed
+reliability, what a lossy radio link needs; over `tcp/` the same loss fails, see the test); 100 ms
+of delay is a user-space TCP proxy (tests.netfault) between the clients and the fleet router. Where
+namespaces or iptables cannot be made, that test is skipped, saying why.
 """
 
 from __future__ import annotations
@@ -563,9 +565,10 @@ def _stop_proc(proc: subprocess.Popen | None, timeout_s: float = 30.0) -> None:
 
 def run_under_loss(tmp: Path, *, proto: str = "tcp", loss: float = LOSS, loss_s: float = LOSS_S,
                    directions: tuple[str, ...] = ("--dport", "--sport")) -> dict:
-    """The whole fleet (`fleet run`, its routers in-process) inside a network namespace of our own;
-    once the world steps, iptables drops `loss` of the `proto` packets to / from the fleet router's
-    port on the namespace's loopback, for `loss_s` seconds (to the end of the run). Returns figures."""
+    """The whole fleet (`fleet run`, its routers in-process) inside a network namespace of our own, its fleet
+    network on `<proto>/127.0.0.1:7447`; once the world steps, iptables drops `loss` of the packets (TCP and
+    UDP alike) to / from the fleet router's port on the namespace's loopback, for `loss_s` seconds (to the
+    end of the run). Returns figures."""
     fleet = load_fleet(PAPER)
     keys = Keys(fleet.name)
     tmp.mkdir(parents=True, exist_ok=True)
@@ -606,7 +609,7 @@ def run_under_loss(tmp: Path, *, proto: str = "tcp", loss: float = LOSS, loss_s:
             assert time.monotonic() < deadline, "the fleet in the namespace did not start stepping"
             time.sleep(0.05)
         tcp0 = ns.tcp_counters()
-        ns.add_random_drop(port, loss, proto=proto, directions=directions)
+        ns.add_random_drop(port, loss, proto=("tcp", "udp"), directions=directions)  # whatever the link carries
         t_on = time.monotonic()
         code = fleet_proc.wait(duration + 120.0)
         t_off = time.monotonic()
@@ -624,8 +627,20 @@ def run_under_loss(tmp: Path, *, proto: str = "tcp", loss: float = LOSS, loss_s:
     xe, ye = tracking_errors_from_poses(fleet, times, tr["poses"])
     err = np.maximum(np.abs(xe), np.abs(ye)).max(axis=1)
     lossy = times >= times[-1] - (t_off - t_on)  # the world's last (t_off - t_on) s: under loss
-    gone = [json.loads(line)["key"].rsplit("/alive/", 1)[-1] for t, line in lines if t >= t_on and '"gone"' in line]
+    # the world's end, as the witness saw it: the report (every 0.2 s) just before the one in which its status
+    # count last grew (it sends one a second and a last one when done); liveliness lost before that was lost
+    # under loss, not at the shutdown
+    t_end, last, t_prev = t_off, -1, t_on
+    for t, line in lines:
+        if line.startswith("{") and '"counts"' in line:
+            n = json.loads(line).get("counts", {}).get(f"{keys.status}/world", 0)
+            if n > last:
+                t_end, last = t_prev, n
+            t_prev = t
+    gone = [json.loads(line)["key"].rsplit("/alive/", 1)[-1] for t, line in lines
+            if t_on <= t <= t_end and '"gone"' in line]
     agents = {i: json.loads((work / f"agent{i}.json").read_text()) for i in fleet.follower_ids}
+    world = json.loads((work / "world.json").read_text())
     return {
         "proto": proto, "loss": loss, "directions": directions, "loss_on_s": t_off - t_on,
         "packets_seen": seen, "packets_dropped": dropped,
@@ -636,6 +651,11 @@ def run_under_loss(tmp: Path, *, proto: str = "tcp", loss: float = LOSS, loss_s:
         "zero_ticks": {i: a.get("zero_commands", {}) for i, a in agents.items()},
         "ticks": {i: a.get("ticks", 0) for i, a in agents.items()},
         "exit_codes": summary["exit_codes"], "left_in_namespace": len(left),
+        # at the world, while it stepped (all but the first ~0.2 s under loss): commands received, and how many
+        # were a watchdog's zero
+        "world_cmds": {int(k): v for k, v in world.get("run_cmd_counts", {}).items() if int(k) != LEADER_ID},
+        "world_zero_cmds": {int(k): v for k, v in world.get("run_zero_cmd_counts", {}).items() if int(k) != LEADER_ID},
+        "latency_ms": world.get("latency_ms", {}),
     }
 
 
@@ -647,28 +667,37 @@ def print_loss(f: dict) -> None:
     print(f"  worst |x_e|,|y_e| under loss {f['worst_under_loss_m']:.4f} m (limit {TOLERANCE_M} m), whole run "
           f"{f['worst_m']:.4f} m, final {f['final_m']:.4f} m; min distance {f['min_distance_m']:.3f} m")
     zero_share = {i: round(sum(z.values()) / max(f["ticks"][i], 1), 3) for i, z in f["zero_ticks"].items()}
-    print(f"  liveliness lost under loss: {len(f['gone'])} {f['gone'][:8]}; share of zero-command ticks per agent "
-          f"{zero_share}; by reason {f['zero_ticks']}")
+    world_share = {i: round(z / max(f["world_cmds"].get(i, 0), 1), 3) for i, z in f["world_zero_cmds"].items()}
+    lat = f["latency_ms"]
+    print(f"  liveliness lost under loss (before the world's end): {len(f['gone'])} {f['gone'][:8]}")
+    print(f"  zero commands received by the world while it stepped, share per agent {world_share} "
+          f"(of {f['world_cmds']} received); sensing -> command latency at the world p50 {lat.get('p50', math.nan):.1f} ms, "
+          f"p99 {lat.get('p99', math.nan):.1f} ms")
+    print(f"  agents' own zero-command ticks (whole run, start and shutdown included): share {zero_share}; "
+          f"by reason {f['zero_ticks']}")
     print(f"  exit codes {f['exit_codes']}; processes left in the namespace at the end: {f['left_in_namespace']}")
 
 
 @pytest.mark.slow
 def test_20_percent_packet_loss_for_60s_keeps_the_formation(tmp_path):
-    """The whole fleet inside a network namespace of our own; once it steps, iptables drops 20 % of the
-    packets to and from the fleet router's port for 60 s: the fleet (started converged) stays within 0.2 m."""
+    """The whole fleet inside a network namespace of our own, its fleet network on a `udp/` endpoint (the
+    transport for a lossy radio link: Zenoh's reliable UDP with mixed reliability, shared/zenoh_bus.py); once it
+    steps, iptables drops 20 % of the packets, TCP and UDP alike, to and from the fleet router's port for 60 s:
+    the fleet (started converged) stays within 0.2 m and every process exits 0."""
     _skip_without_netns()
-    f = run_under_loss(tmp_path, proto="tcp")
+    f = run_under_loss(tmp_path, proto="udp")
     print_loss(f)
     assert f["loss_on_s"] >= LOSS_S
     assert 0.15 <= f["packets_dropped"] / max(f["packets_seen"], 1) <= 0.25 and f["packets_dropped"] > 1000, f
     assert all(v == 0 for v in f["exit_codes"].values()), f["exit_codes"]
-    if f["worst_under_loss_m"] >= TOLERANCE_M:
-        # Known, measured: over TCP, 20 % loss of every packet (data and ACKs) becomes retransmission
-        # stalls of 0.2-1+ s (RTO 200 ms, doubling); sessions lose their 1 s lease and reconnect; the
-        # 0.2 s / 0.5 s watchdogs stop the followers a third to a half of the time while the leader
-        # goes on. Reported, not hidden: this turns into XPASS once the transport copes.
-        pytest.xfail(f"20 % loss over TCP: worst formation error {f['worst_under_loss_m']:.3f} m >= {TOLERANCE_M} m "
-                     f"(min distance {f['min_distance_m']:.3f} m)")
+    assert f["worst_under_loss_m"] < TOLERANCE_M, f"worst formation error under loss {f['worst_under_loss_m']:.3f} m"
+    # the control data stays timely: the watchdogs (sensing 0.2 s, reference 0.5 s) seldom fire
+    for i, n in f["world_cmds"].items():
+        assert n > 0 and f["world_zero_cmds"][i] / n < 0.05, (i, f["world_zero_cmds"][i], n)
+    # Over TCP (run_under_loss(proto="tcp"), bench/bench_faults.py --variants) the same loss fails, measured:
+    # every packet's 20 % (data and ACKs) becomes retransmission stalls of 0.2-1.4 s (RTO 200 ms, doubling)
+    # and head-of-line blocking; sessions lose their 1 s lease and reconnect; the 0.2 s sensing watchdog
+    # stops the followers half of the time while the leader goes on: 0.3-0.7 m.
 
 
 def _steady_rms(times: np.ndarray, xe: np.ndarray, ye: np.ndarray, window=STEADY_WINDOW_S) -> float:

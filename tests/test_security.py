@@ -33,9 +33,14 @@ def certs(tmp_path_factory):
     return make_certs(FLEET, tmp_path_factory.mktemp("certs"))
 
 
-@pytest.fixture
-def secure_router(certs):
-    ep = free_tcp_endpoint().replace("tcp/", "tls/")
+# the two secure links: TLS over TCP, and QUIC (TLS over UDP, mixed reliability: a `udp/` fleet endpoint
+# with --secure); each holds to the same access-control list
+SECURE_LINKS = {"tls": "tcp", "quic": "udp"}  # secure protocol -> its plain counterpart
+
+
+@pytest.fixture(params=sorted(SECURE_LINKS))
+def secure_router(certs, request):
+    ep = f"{request.param}/{free_tcp_endpoint().split('/', 1)[1]}"
     r = open_bus(SessionConfig(mode="router", listen=(ep,), tls=tls_server(certs), access_control=fleet_acl(FLEET)))
     opened = [r]
 
@@ -77,9 +82,10 @@ def test_session_without_certificate_receives_nothing(secure_router, certs):
     with pytest.raises(Exception, match="Unable to connect"):
         open_bus(SessionConfig(mode="client", connect=(ep,), tls={"root_ca_certificate": str(certs / "ca.pem")},
                                extra={"connect/timeout_ms": 1500}))
-    # and plain TCP to the TLS port gets nowhere either
+    # and the plain link (TCP, or QUIC without TLS) to the secure port gets nowhere either
+    proto, rest = ep.split("/", 1)
     with pytest.raises(Exception, match="Unable to connect"):
-        open_bus(SessionConfig(mode="client", connect=(ep.replace("tls/", "tcp/"),),
+        open_bus(SessionConfig(mode="client", connect=(f"{SECURE_LINKS[proto]}/{rest}",),
                                extra={"connect/timeout_ms": 1500}))
 
 
@@ -146,14 +152,15 @@ def _tcpdump():
 
 
 @pytest.mark.skipif(not _tcpdump(), reason="tcpdump not installed (apt-get install tcpdump): capture test skipped")
-@pytest.mark.parametrize("secure", [False, True], ids=["plain-tcp-control", "tls"])
-def test_capture_holds_no_key_names_with_tls(tmp_path, secure):
-    """With TLS on, a capture of the fleet network's port holds none of the key names
-    (plain TCP, the control, shows them: the capture is real)."""
+@pytest.mark.parametrize("proto, secure", [("tcp", False), ("tcp", True), ("udp", False), ("udp", True)],
+                         ids=["plain-tcp-control", "tls", "plain-udp-control", "quic"])
+def test_capture_holds_no_key_names_with_tls(tmp_path, proto, secure):
+    """With TLS on (TLS over TCP, or QUIC for a `udp/` endpoint), a capture of the fleet network's port
+    holds none of the key names (the plain link, the control, shows them: the capture is real)."""
     port = int(free_tcp_endpoint().rsplit(":", 1)[1])
-    ep = f"{'tls' if secure else 'tcp'}/127.0.0.1:{port}"
+    ep = f"{'tls' if secure and proto == 'tcp' else proto}/127.0.0.1:{port}"  # harness: udp/ -> quic/ when secure
     pcap = tmp_path / "fleet.pcap"
-    dump = subprocess.Popen([_tcpdump(), "-i", "lo", "-U", "-w", str(pcap), f"tcp port {port}"],
+    dump = subprocess.Popen([_tcpdump(), "-i", "lo", "-U", "-w", str(pcap), f"{proto} port {port}"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         # tcpdump prints "listening on lo" once it captures: wait for it (bounded)
@@ -171,7 +178,8 @@ def test_capture_holds_no_key_names_with_tls(tmp_path, secure):
     assert len(data) > 50_000, f"capture too small to mean anything: {len(data)} bytes"
     names = [k.encode() for k in (KEYS.ref, KEYS.est(3), KEYS.sense(1), KEYS.cmd(2), KEYS.formation, "fleet/paper")]
     found = {n.decode(): data.count(n) for n in names}
-    print(f"{'TLS' if secure else 'plain TCP'}: {len(data)} bytes captured; key names found: {json.dumps(found)}")
+    print(f"{summary['fleet_endpoint']} ({'secure' if secure else 'plain'}): {len(data)} bytes captured; "
+          f"key names found: {json.dumps(found)}")
     if secure:
         assert all(v == 0 for v in found.values()), found
     else:
