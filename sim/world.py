@@ -90,6 +90,10 @@ class World:
         self.n_lat = 0
         self.cmd_counts = np.zeros(len(self.ids), dtype=int)
         self.ahead: list[dict[int, tuple[float, float]]] = [{} for _ in self.ids]  # lockstep: step -> (v, ω)
+        # realtime, while the world steps: commands received, and those that were a watchdog's zero (a reason)
+        self.stepping = False
+        self.run_cmds = np.zeros(len(self.ids), dtype=int)
+        self.run_zero_cmds = np.zeros(len(self.ids), dtype=int)
         self.nonfinite_cmds = 0
         self.t = 0.0
         self.failed = False
@@ -179,6 +183,9 @@ class World:
                         got.add(n)
                     continue
                 self.v[n], self.w[n], self.cmd_t[n] = m.v_mps, m.omega_radps, ev.t_s
+                if self.stepping:
+                    self.run_cmds[n] += 1
+                    self.run_zero_cmds[n] += bool(m.reason)
                 got.add(n)
                 if m.sense_time_s is not None and m.robot != LEADER_ID and not m.reason:
                     # receive time of the command (wall clock), not the time of this drain
@@ -273,6 +280,7 @@ class World:
         start = time.monotonic()
         next_t = start
         n_frames = int(round(self.opts.duration_s * rate))
+        self.stepping = True
         for f in range(n_frames):
             if stop.is_set():
                 break
@@ -292,6 +300,7 @@ class World:
             delay = next_t - time.monotonic()
             if delay > 0:
                 stop.wait(delay)
+        self.stepping = False
         self._progress(n_frames, n_frames, done=True)
 
     def _integrate(self, dt: float) -> None:
@@ -330,6 +339,8 @@ class World:
         out = {"role": "world", "steps": self.n_rec, "min_distance_m": self.min_distance,
                "sim_time_s": self.t, "run_wall_s": getattr(self, "run_wall_s", None),
                "cmd_counts": {str(r): int(c) for r, c in zip(self.ids, self.cmd_counts)},
+               "run_cmd_counts": {str(r): int(c) for r, c in zip(self.ids, self.run_cmds)},
+               "run_zero_cmd_counts": {str(r): int(c) for r, c in zip(self.ids, self.run_zero_cmds)},
                "nonfinite_cmds": self.nonfinite_cmds, "rejected_messages": self.rejects.snapshot(),
                "cpu_s": round(time.process_time(), 3)}
         if lat.size:
