@@ -88,7 +88,8 @@ class World:
         self.min_distance = float("inf")
         self._lat = np.full(max(1000, int(opts.duration_s * fleet.rate_hz * len(fleet.follower_ids) * 1.2)), np.nan)
         self.n_lat = 0
-        self.cmd_counts = np.zeros(len(self.ids), dtype=int)
+        self.cmd_counts = np.zeros(len(self.ids), dtype=int)  # command messages received
+        self.commanded_steps = np.zeros(len(self.ids), dtype=int)  # lockstep: steps run on the robot's own command
         self.ahead: list[dict[int, tuple[float, float]]] = [{} for _ in self.ids]  # lockstep: step -> (v, ω)
         # realtime, while the world steps: commands received, and those that were a watchdog's zero (a reason)
         self.stepping = False
@@ -267,6 +268,8 @@ class World:
             for n in range(len(self.ids)):
                 if n not in got:  # a robot whose agent is down stands still
                     self.v[n] = self.w[n] = 0.0
+                else:
+                    self.commanded_steps[n] += 1
             self._integrate(dt)
             self.t = (k + 1) * dt
             self._record(self.t, k + 1)
@@ -339,6 +342,7 @@ class World:
         out = {"role": "world", "steps": self.n_rec, "min_distance_m": self.min_distance,
                "sim_time_s": self.t, "run_wall_s": getattr(self, "run_wall_s", None),
                "cmd_counts": {str(r): int(c) for r, c in zip(self.ids, self.cmd_counts)},
+               "commanded_steps": {str(r): int(c) for r, c in zip(self.ids, self.commanded_steps)},
                "run_cmd_counts": {str(r): int(c) for r, c in zip(self.ids, self.run_cmds)},
                "run_zero_cmd_counts": {str(r): int(c) for r, c in zip(self.ids, self.run_zero_cmds)},
                "nonfinite_cmds": self.nonfinite_cmds, "rejected_messages": self.rejects.snapshot(),

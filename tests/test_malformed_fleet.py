@@ -202,7 +202,8 @@ def test_fleet_under_malformed_messages_keeps_converging_and_counts_every_reject
         assert abs(f["final_xe_m"]) < 0.05 and abs(f["final_ye_m"]) < 0.05, (rid, f)
     world = json.loads((work / "world.json").read_text())
     assert world["nonfinite_cmds"] == 0
-    assert all(world["cmd_counts"][str(r)] >= DURATION_S * fleet.rate_hz for r in [0] + fleet.follower_ids)
+    # every step ran on every robot's own command (the leader's come 20 steps to a message)
+    assert all(world["commanded_steps"][str(r)] == round(DURATION_S * fleet.rate_hz) for r in [0] + fleet.follower_ids)
     # not even a rounding error: the run equals the in-process reference simulator (no injection) to 1e-9 m
     ref = _reference_final_poses(initial, DURATION_S, tmp_path / "reference.json")
     worst = max(max(abs(a - b) for a, b in zip(summary["final_poses"][rid][:2], pose[:2]))
