@@ -12,6 +12,7 @@ step's start is printed per process, kind and key: the critical path reads top t
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import os
 import statistics
@@ -23,14 +24,13 @@ from _common import ROOT, run
 
 
 def role_of(argv: list[str]) -> str:
-    for i, a in enumerate(argv):
+    """The fleet role of a traced process, from its command line (`fleet agent … --robot N` etc.)."""
+    for a in argv:
         if a in ("world", "bridge", "leader"):
             return a
         if a == "agent":
             return f"agent{argv[argv.index('--robot') + 1]}" if "--robot" in argv else "agent"
-        if a.endswith("harness") or a == "run":
-            return "harness"
-    return os.path.basename(argv[0]) if argv else "?"
+    return "harness"
 
 
 def main() -> None:
@@ -56,8 +56,6 @@ def main() -> None:
         raise SystemExit("too few steps traced")
     steps = steps[len(steps) // 10:]  # skip the first tenth (warm-up)
     period = statistics.median(b - a for a, b in zip(steps, steps[1:]))
-    import bisect
-
     offsets: dict[tuple, list[float]] = defaultdict(list)
     for role, _conn, events in traces:
         for t, kind, key in events:

@@ -161,13 +161,10 @@ class Leader:
             self.bus.put(f"{self.keys.status}/leader", json.dumps(status).encode())
 
     # ----------------------------------------------------------------- tick
-    def _send_ahead(self, until: int) -> None:
-        """Lockstep: the reference and cmd/0 for steps [sent_until, until) in one message each
-        (the trajectory is known ahead; the world's clock comes every few steps). Receivers
-        keep the newest values for a step they have not yet used (an estop supersedes)."""
-        start = max(self.sent_until, self.k)
-        if until <= start:
-            return
+    def _publish(self, start: int, until: int) -> None:
+        """The reference and cmd/0 for steps [start, until) in one message each: one step in
+        realtime; in lockstep those ahead too (`ahead`). Zero while the estop is engaged (the
+        leader stands still: so does its reference)."""
         dt = self.fleet.dt_s
         pts = [(0.0, 0.0, 0.0) if self.estop else reference(self.fleet.leader, j * dt) for j in range(start, until)]
         (v_r, w_r, dv_r), rest = pts[0], tuple(pts[1:])
@@ -177,21 +174,22 @@ class Leader:
         self.bus.put(self.keys.cmd(LEADER_ID), encode(Command(
             robot=LEADER_ID, step=start, time_s=t_s, v_mps=v_r, omega_radps=w_r, reason="estop" if self.estop else "",
             ahead=tuple((v, w) for v, w, _ in rest))))
-        self.sent_until = until
         self.ticks += until - start
         self.rate.tick()
 
-    def _tick(self, step: int, t_s: float) -> None:
+    def _send_ahead(self, until: int) -> None:
+        """Lockstep: steps [sent_until, until) (the trajectory is known ahead; the world's clock
+        comes every few steps). Receivers keep the newest values for a step they have not yet
+        used (an estop supersedes)."""
+        start = max(self.sent_until, self.k)
+        if until > start:
+            self._publish(start, until)
+            self.sent_until = until
+
+    def _tick(self, step: int) -> None:
+        """Realtime: this step's reference and cmd/0."""
         self._activate_due()
-        v_r, w_r, dv_r = reference(self.fleet.leader, t_s)
-        if self.estop:  # the leader stands still: so does its reference
-            v_r, w_r, dv_r = 0.0, 0.0, 0.0
-        self.bus.put(self.keys.ref, encode(Ref(step=step, time_s=t_s, v_r_mps=v_r, omega_r_radps=w_r, dv_r_mps2=dv_r)))
-        v, w, reason = (0.0, 0.0, "estop") if self.estop else (v_r, w_r, "")
-        self.bus.put(self.keys.cmd(LEADER_ID), encode(Command(robot=LEADER_ID, step=step, time_s=t_s, v_mps=v,
-                                                              omega_radps=w, reason=reason)))
-        self.ticks += 1
-        self.rate.tick()
+        self._publish(step, step + 1)
         self._periodic()
 
     def run(self, stop: threading.Event) -> dict:
@@ -211,7 +209,7 @@ class Leader:
             while not stop.is_set():
                 for e in self.bus.drain():
                     self._handle(e)
-                self._tick(self.k, self.k * dt)
+                self._tick(self.k)
                 self.k += 1
                 next_t += dt
                 delay = next_t - time.monotonic()

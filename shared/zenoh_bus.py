@@ -15,6 +15,7 @@ everything still travels the one TCP stream (where 20 % loss means seconds-long 
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import os
@@ -28,6 +29,7 @@ from shared.bus import Bus, Event, Handle, key_matches
 from shared.security import secure_endpoint  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
+_TRACE_SEQ = itertools.count()
 
 # Control-rate streams of the fleet network: each sample supersedes the previous one a tick
 # later, so in realtime a lost one is better missed than retransmitted late (and holding up
@@ -245,7 +247,7 @@ class ZenohBus(Bus):
     def _write_trace(self) -> None:
         import sys
 
-        name = f"{os.getpid()}-{abs(hash(self.config.connect)) % 10**6}.json"
+        name = f"{os.getpid()}-{next(_TRACE_SEQ)}.json"  # a process may have two buses (fleet, mocap)
         with open(os.path.join(self._trace_dir, name), "w") as f:
             json.dump({"argv": sys.argv, "connect": list(self.config.connect), "events": self.trace}, f)
 

@@ -239,7 +239,7 @@ def test_leader_latches_the_estop_and_stands_still_while_engaged(paper):
     assert state() is False
     leader._handle(Event("sample", keys.estop, encode(Estop(engaged=True))))
     assert leader.estop and state() is True
-    leader._tick(10, 0.2)
+    leader._tick(10)
     got = {e.key: e.payload for e in watcher.drain()}
     assert decode(Estop, got[keys.estop]) == Estop(engaged=True, source="leader")  # echoed at once
     ref, cmd0 = decode(Ref, got[keys.ref]), decode(Command, got[keys.cmd(0)])
@@ -256,7 +256,7 @@ def test_leader_latches_the_estop_and_stands_still_while_engaged(paper):
     leader._last_estop_repeat -= 2 * ESTOP_REPEAT_S
     leader._periodic()
     assert keys.estop not in [e.key for e in watcher.drain()]  # released: not repeated
-    leader._tick(11, 0.22)
+    leader._tick(11)
     ref = decode(Ref, {e.key: e.payload for e in watcher.drain()}[keys.ref])
     assert ref.v_r_mps == paper.leader.v_r
 
