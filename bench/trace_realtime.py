@@ -109,11 +109,13 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--worst", type=float, default=0.01)
     ap.add_argument("--load", type=int, default=0, help="busy processes beside the fleet")
+    ap.add_argument("--zenoh-mode", default="client", choices=["client", "peer"],
+                    help="the children's sessions: through the harness's router, or direct peer links")
     args = ap.parse_args()
     trace_dir = Path(tempfile.mkdtemp(prefix="fleet-trace-"))
     os.environ["FLEET_TRACE"] = str(trace_dir)
     with cpu_load(args.load):
-        s = run(Path(args.fleet), mode="realtime", duration_s=args.duration, seed=1)
+        s = run(Path(args.fleet), mode="realtime", duration_s=args.duration, seed=1, zenoh_mode=args.zenoh_mode)
     print(f"traces in {trace_dir}; the run's own latency_ms {s['latency_ms']}")
     traces = load_traces(trace_dir)
     robots = sorted(int(r.removeprefix("agent")) for r in traces if r.startswith("agent"))
