@@ -18,6 +18,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from shared.lean import skip_pydantic_plugin_scan
+
+skip_pydantic_plugin_scan()  # before the first pydantic model is built (shared.lean): 3.3 MB less per agent
+
 from shared.fleetfile import FleetFile, FleetFileError, load_fleet
 from shared.proc import ProcessContext, check_writable, initial_entry, ros2_from_env, tls_for, write_json_atomic
 from shared.ros2 import Ros2Settings
@@ -109,7 +113,10 @@ def main(argv: list[str] | None = None) -> int:
         ros2 = ros2_from_env(fleet)
     except ValueError as err:
         p.error(str(err))
-    ctx = ProcessContext.from_env(zenoh_mode=a.zenoh_mode, tls=tls)
+    try:
+        ctx = ProcessContext.from_env(zenoh_mode=a.zenoh_mode, tls=tls)
+    except ValueError as err:  # FLEET_RT_PRIORITY
+        p.error(str(err))
     try:
         return run_agent(fleet, a.robot, mode=a.mode, fleet_endpoint=a.fleet_endpoint, initial=a.initial, seed=a.seed,
                          stats=a.stats, ctx=ctx, ros2=ros2)

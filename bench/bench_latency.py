@@ -39,12 +39,14 @@ def start_pair(endpoint: str, mode: str, duration: float, listen_side: str | Non
     return sub, pub
 
 
-def window(duration: float) -> dict:
-    """One measurement: the fleet and the two bare pairs side by side."""
+def window(duration: float, rt_priority: int | None = None, zenoh_mode: str = "client") -> dict:
+    """One measurement: the fleet and the two bare pairs side by side (`rt_priority`: the fleet's processes
+    under SCHED_RR, `fleet run --rt-priority`; the pairs stay at normal priority)."""
     fleet_ep = free_tcp_endpoint()
     result: dict = {}
     th = threading.Thread(target=lambda: result.setdefault(
-        "summary", run(PAPER, mode="realtime", duration_s=duration, seed=1, fleet_endpoint=fleet_ep)))
+        "summary", run(PAPER, mode="realtime", duration_s=duration, seed=1, fleet_endpoint=fleet_ep,
+                       rt_priority=rt_priority, zenoh_mode=zenoh_mode)))
     th.start()
     pair_duration = duration + 5  # the fleet's start-up is a few seconds
     pairs = {"bare pair, peer to peer": start_pair(free_tcp_endpoint(), "peer", pair_duration, listen_side="sub"),
@@ -79,20 +81,33 @@ def main() -> None:
     ap.add_argument("--load", type=int, default=3, help="busy processes in the loaded variant (0: quiet only)")
     ap.add_argument("--duty", type=float, default=1.0, help="each busy process spins this share of every 10 ms")
     ap.add_argument("--rounds", type=int, default=1, help="quiet/loaded pairs, alternating")
+    ap.add_argument("--rt-priority", type=int, default=None,
+                    help="also a loaded window with the fleet's processes under SCHED_RR at this priority "
+                         "(fleet run --rt-priority; the load stays at normal priority)")
+    ap.add_argument("--zenoh-mode", default="client", choices=["client", "peer"],
+                    help="the fleet's sessions (the bare pairs are the same either way)")
     args = ap.parse_args()
-    quiet, loaded = [], []
+    quiet, loaded, loaded_rt = [], [], []
     for _ in range(args.rounds):
-        quiet.append(window(args.duration))
+        quiet.append(window(args.duration, zenoh_mode=args.zenoh_mode))
         show("quiet", quiet[-1])
         if args.load:
             with cpu_load(args.load, args.duty):
-                loaded.append(window(args.duration))
+                loaded.append(window(args.duration, zenoh_mode=args.zenoh_mode))
             show(f"loaded: {args.load} busy processes at {args.duty:.0%} duty beside the fleet", loaded[-1])
+            if args.rt_priority:
+                with cpu_load(args.load, args.duty):
+                    loaded_rt.append(window(args.duration, args.rt_priority, args.zenoh_mode))
+                show(f"loaded, the fleet under SCHED_RR {args.rt_priority} (--rt-priority)", loaded_rt[-1])
     key = "fleet: frame -> command (3 hops)"
-    for q, lo in zip(quiet, loaded):
+    for i, (q, lo) in enumerate(zip(quiet, loaded)):
         print(f"\nunder load the fleet's p50 grew {lo[key]['p50'] / q[key]['p50']:.1f}x, its p99 "
               f"{lo[key]['p99'] / q[key]['p99']:.1f}x (bare pair via the router: p99 "
               f"{lo['bare pair, via the router']['p99'] / q['bare pair, via the router']['p99']:.1f}x)")
+        if i < len(loaded_rt):
+            rt = loaded_rt[i]
+            print(f"under load with --rt-priority {args.rt_priority}: the fleet's p50 {rt[key]['p50'] / q[key]['p50']:.1f}x, "
+                  f"p99 {rt[key]['p99'] / q[key]['p99']:.1f}x of quiet")
     f = quiet[-1][key]
     print(f"targets, quiet: p50 <= 2 ms ({f['p50']:.2f}: {'met' if f['p50'] <= 2 else 'NOT met'}), "
           f"p99 <= 5 ms ({f['p99']:.2f}: {'met' if f['p99'] <= 5 else 'NOT met'})")

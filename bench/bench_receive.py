@@ -7,7 +7,8 @@ one into their own loop, as the fleet's processes do, and measure, over the send
 (start-up excluded), their own CPU time (every thread of the process: Zenoh's, the callback's, the
 loop's) per sample, and the latency from put to the loop. The variants run side by side, in
 alternation, in one run (`receive="thread"`: Zenoh-Python's default, a Python thread per subscriber
-runs the callback; `"direct"`: the callback runs on Zenoh's receiving thread).
+runs the callback; `"direct"`: the callback runs on Zenoh's receiving thread), beside `"bare"`: a
+callback that only notes the sample, no queue and no loop, the floor any Python subscriber pays.
 """
 
 from __future__ import annotations
@@ -30,7 +31,40 @@ from shared.zenoh_bus import SessionConfig, open_bus  # noqa: E402
 KEY = "bench/receive/data"
 
 
+def bare_subscriber(bus, idx: int) -> None:
+    """The floor: Zenoh-Python's own callback thread calling a function that only notes the sample
+    (no queue, no hand-over to a loop): what any Python subscriber pays per sample before its own work."""
+    import threading
+
+    got, done = [], threading.Event()
+    c0 = []
+
+    def on_sample(sample) -> None:
+        (t_sent, seq) = struct.unpack_from("<dq", sample.payload.to_bytes())
+        if seq < 0:
+            done.set()
+            return
+        if not c0:
+            c0.append(time.process_time())
+        got.append(time.monotonic() - t_sent)
+
+    sub = bus.session.declare_subscriber(KEY, on_sample)
+    bus.token(f"bench/receive/ready/{idx}")
+    done.wait(120)
+    cpu = time.process_time() - (c0[0] if c0 else 0.0)
+    sub.undeclare()
+    lat = sorted(got)
+    n = len(lat)
+    print(json.dumps({"n": n, "cpu_us_per_sample": 1e6 * cpu / max(n, 1),
+                      "p50_ms": 1e3 * lat[n // 2] if lat else None,
+                      "p99_ms": 1e3 * lat[int(0.99 * (n - 1))] if lat else None}))
+
+
 def subscriber(endpoint: str, receive: str, idx: int) -> None:
+    if receive == "bare":
+        with open_bus(SessionConfig(mode="client", connect=(endpoint,))) as bus:
+            bare_subscriber(bus, idx)
+        return
     with open_bus(SessionConfig(mode="client", connect=(endpoint,), receive=receive)) as bus:
         bus.subscribe(KEY)
         bus.token(f"bench/receive/ready/{idx}")
@@ -91,7 +125,8 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--subscribers", type=int, default=3)
-    ap.add_argument("--receive", default="thread,direct")
+    ap.add_argument("--receive", default="bare,thread,direct",
+                    help="bare: Zenoh's callback only (the floor); thread, direct: into the loop, as the fleet")
     ap.add_argument("--repeat", type=int, default=2)
     a = ap.parse_args()
     results: dict[str, list[dict]] = {}

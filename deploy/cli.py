@@ -8,7 +8,11 @@ from typing import Optional
 
 import typer
 
-from shared.fleetfile import FleetFile
+from shared.lean import skip_pydantic_plugin_scan
+
+skip_pydantic_plugin_scan()  # before the first pydantic model is built (shared.lean): 0.1 s less per process start
+
+from shared.fleetfile import FleetFile  # noqa: E402
 
 from deploy import cli_common as need
 from deploy import cli_console, cli_deploy, cli_operator
@@ -104,7 +108,10 @@ def _ctx(tls_dir: Optional[Path], identity: Optional[str], zenoh_mode: str = "cl
         tls = tls_for(tls_dir, identity)
     except ValueError as err:  # (the commands check it first: need.tls_identity)
         raise typer.BadParameter(str(err), param_hint="--tls-dir")
-    return ProcessContext.from_env(zenoh_mode=zenoh_mode, tls=tls)
+    try:
+        return ProcessContext.from_env(zenoh_mode=zenoh_mode, tls=tls)
+    except ValueError as err:  # FLEET_RT_PRIORITY
+        raise typer.BadParameter(str(err))
 
 
 def _ros2_from_env(f: FleetFile):
@@ -428,6 +435,10 @@ def run(
     world_engine: str = typer.Option("kinematic", "--world", help="the world's engine: kinematic | mujoco (rigid "
                                                                   "bodies on wheels; pip install -e '.\\[physics]')"),
     accel_limit: Optional[float] = AccelLimitOpt,
+    rt_priority: Optional[int] = typer.Option(None, "--rt-priority", min=1, max=99,
+                                              help="run every fleet process under SCHED_RR at this priority "
+                                                   "(1-99; needs root or CAP_SYS_NICE): the latency holds when "
+                                                   "other programs load the cores"),
 ) -> None:
     """Run the whole fleet as separate processes on loopback (world, bridge, leader, agents)."""
     from deploy.harness import RunOptions, run_fleet
@@ -446,7 +457,7 @@ def run(
                       mocap_endpoint=mocap_endpoint, workdir=workdir,
                       progress=not quiet, secure=secure, zenoh_mode=zenoh_mode, console_http=console_http,
                       announce=lambda line: typer.echo(line, err=True), world=world_engine,
-                      accel_limit=accel_limit)
+                      accel_limit=accel_limit, rt_priority=rt_priority)
     import signal as _signal
 
     def _term(signum, frame):  # SIGTERM: stop the fleet like Ctrl-C does

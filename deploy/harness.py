@@ -70,6 +70,7 @@ class RunOptions:
     console_http: str | None = None  # also run `fleet console` on the run, serving its page at this HOST:PORT
     world: str = "kinematic"  # the world's engine (sim.engines): "kinematic" | "mujoco"
     accel_limit: float | None = None  # MuJoCo: the wheels' acceleration ramp, m/s² (None: the platform's)
+    rt_priority: int | None = None  # children under SCHED_RR at this priority (FLEET_RT_PRIORITY, shared.proc)
 
 
 @dataclass
@@ -176,7 +177,10 @@ class Harness:
                                        else [])]
 
     def _start(self, child: Child) -> None:
-        child.proc = spawn(child.argv, child.log_path, env={"PYTHONUNBUFFERED": "1"}, cwd=ROOT)
+        env = {"PYTHONUNBUFFERED": "1"}
+        if self.opts.rt_priority is not None:
+            env["FLEET_RT_PRIORITY"] = str(self.opts.rt_priority)
+        child.proc = spawn(child.argv, child.log_path, env=env, cwd=ROOT)
 
     # ----------------------------------------------------------------- run
     def run(self) -> dict:

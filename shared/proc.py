@@ -179,13 +179,16 @@ class ProcessContext:
     trace_dir: str | None = None  # FLEET_TRACE: every bus put/receive, see shared.zenoh_bus.SessionConfig
     profile_dir: str | None = None  # FLEET_PROFILE: a cProfile of the process's loop
     receive: str = "thread"  # FLEET_RECEIVE: how samples reach the loop (shared.zenoh_bus.SessionConfig)
+    rt_priority: int | None = None  # FLEET_RT_PRIORITY: run under SCHED_RR at this priority (1-99), see start
 
     @classmethod
     def from_env(cls, *, zenoh_mode: str = "client", tls: dict | None = None) -> "ProcessContext":
+        """ValueError, naming the variable, for a FLEET_RT_PRIORITY that is not an integer 1-99."""
         env = os.environ
         return cls(zenoh_mode=zenoh_mode, tls=tls, log_level=env.get("FLEET_LOG") or None,
                    trace_dir=env.get("FLEET_TRACE") or None, profile_dir=env.get("FLEET_PROFILE") or None,
-                   receive=env.get("FLEET_RECEIVE") or "thread")
+                   receive=env.get("FLEET_RECEIVE") or "thread",
+                   rt_priority=parse_rt_priority(env.get("FLEET_RT_PRIORITY")))
 
     def session(self, fleet, endpoint: str | None, which: str = "fleet", realtime: bool = True):
         """The shared.zenoh_bus.SessionConfig of one of the fleet's networks (TLS on the fleet network only)."""
@@ -201,6 +204,8 @@ class ProcessContext:
 
         setup_logging(name, self.log_level)
         init_logging()
+        if self.rt_priority is not None:  # before any session opens: Zenoh's threads inherit the policy
+            set_rt_priority(self.rt_priority)
         return install_stop()
 
     def run_loop(self, name: str, fn, *args) -> tuple:
@@ -220,6 +225,35 @@ class ProcessContext:
             finally:
                 prof.dump_stats(str(Path(self.profile_dir) / f"{name}.prof"))
         return result, gc_pauses.summary()
+
+
+def parse_rt_priority(text: str | None) -> int | None:
+    """FLEET_RT_PRIORITY's value: None when unset or empty, else an integer 1-99 (ValueError otherwise)."""
+    if text is None or text.strip() == "":
+        return None
+    try:
+        prio = int(text)
+    except ValueError:
+        prio = 0
+    if not 1 <= prio <= 99:
+        raise ValueError(f"FLEET_RT_PRIORITY={text!r}: must be an integer from 1 to 99 (SCHED_RR priority), or unset")
+    return prio
+
+
+def set_rt_priority(prio: int) -> bool:
+    """Put this process (the calling thread, and every thread it starts from now on) under SCHED_RR
+    at `prio`, so that its wake-ups preempt ordinary (SCHED_OTHER) work on a busy computer: what keeps
+    a control loop's latency when other programs load the cores (bench/bench_latency.py --rt-priority).
+    The kernel's RT throttling (sched_rt_runtime_us) still leaves other tasks their share. Without the
+    permission (root, CAP_SYS_NICE, or an rtprio limit; systemd: CPUSchedulingPolicy=rr) it logs why
+    and the process runs at normal priority: False."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(prio))
+    except (PermissionError, OSError) as err:
+        logging.getLogger("fleet").warning("FLEET_RT_PRIORITY=%d not applied (%s): running at normal priority; "
+                                           "it needs root, CAP_SYS_NICE or an rtprio limit", prio, err)
+        return False
+    return True
 
 
 def tls_for(tls_dir: str | Path | None, identity: str | None) -> dict | None:

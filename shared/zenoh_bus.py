@@ -111,6 +111,11 @@ class SessionConfig:
             cfg.insert_json5("scouting/multicast/interface", json.dumps("lo"))
         cfg.insert_json5("connect/endpoints", json.dumps([link_endpoint(e) for e in self.connect]))
         cfg.insert_json5("listen/endpoints", json.dumps([link_endpoint(e) for e in self.listen]))
+        if self.mode == "router" and not self.multicast:
+            # a router's open() otherwise spends scouting/delay (500 ms) looking for others to connect to
+            # before it returns; without multicast there is nothing to find (its `connect` endpoints are
+            # dialled either way): 0.5 s less per router start (a `fleet run` opens two)
+            cfg.insert_json5("scouting/delay", json.dumps(0))
         if self.mode == "client" and self.connect:
             # keep retrying while the router comes up instead of failing at open
             cfg.insert_json5("connect/timeout_ms", json.dumps(10000))

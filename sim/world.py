@@ -96,6 +96,7 @@ class World:
         self._poses = np.full((n_rec, n, 3), np.nan)
         self.n_rec = 0
         self.min_distance = float("inf")
+        self._pairs = np.triu_indices(n, 1)  # every pair of robots (i < j), for the closest distance
         self._lat = np.full(max(1000, int(opts.duration_s * fleet.rate_hz * len(fleet.follower_ids) * 1.2)), np.nan)
         self.n_lat = 0
         self._answered = np.full(n, np.nan)  # per robot: the sensing time its latest counted command answered
@@ -142,18 +143,18 @@ class World:
     def _publish_frame(self, t_s: float, step: int | None) -> None:
         self.mocap.put(self.keys.frames, encode(self._frame(t_s, step)))
 
-    def _record(self, t_s: float, step: int) -> None:
+    def _record(self, t_s: float, step: int, wall_ns: int | None = None) -> None:
+        """Ground truth at t_s (the state now), the closest pair so far; `wall_ns`: when that state
+        came to be (default: now)."""
         if self.n_rec < len(self._times):
             self._times[self.n_rec] = t_s
-            self._wall_ns[self.n_rec] = time.time_ns()
+            self._wall_ns[self.n_rec] = time.time_ns() if wall_ns is None else wall_ns
             self._poses[self.n_rec] = self.state
             self.n_rec += 1
-        p = self.state[:, :2]
-        d = p[:, None, :] - p[None, :, :]
-        dist = np.sqrt((d * d).sum(-1))
-        iu = np.triu_indices(len(self.ids), 1)
-        if iu[0].size:
-            self.min_distance = min(self.min_distance, float(dist[iu].min()))
+        if self._pairs[0].size:
+            p = self.state[:, :2]
+            d = p[self._pairs[0]] - p[self._pairs[1]]
+            self.min_distance = min(self.min_distance, float(np.sqrt((d * d).sum(-1).min())))
         if self.opts.publish_truth:
             truth = Truth(step=step, time_s=t_s, poses={rid: tuple(map(float, self.state[n])) for rid, n in self.index.items()})
             self.mocap.put(self.keys.truth, encode(truth))
@@ -243,9 +244,13 @@ class World:
         per_second = max(1, int(round(pacing.rate_hz)))
         self._record(0.0, 0)
         self.stepping = True
+        pending = None  # the record of the state just integrated: taken once the next frame is out
         for k in range(steps):
             pacing.begin(k, self.v, self.w)
             self._publish_frame(pacing.stamp(k), pacing.frame_step(k))
+            if pending is not None:  # off the step's critical path: the bridge already has frame k
+                self._record(*pending)
+                pending = None
             if pacing.clock_due(k):
                 self.bus.put(self.keys.clock, encode(Clock(step=k, time_s=k * dt, every_steps=CLOCK_EVERY_STEPS)))
             if not pacing.advance(k, self.drain, stop, self.v, self.w):
@@ -253,9 +258,11 @@ class World:
                 break
             self._integrate(dt)
             self.t = (k + 1) * dt
-            self._record(self.t, k + 1)
+            pending = (self.t, k + 1, time.time_ns())
             if k % per_second == 0:
                 self._progress(k + 1, steps)
+        if pending is not None:
+            self._record(*pending)
         self.stepping = False
         self._progress(steps, steps, done=True)
 

@@ -114,6 +114,9 @@ CASES = [
     (f"{RUN} --world mujoco --accel-limit 0", "--accel-limit"),
     (f"{RUN} --world mujoco --accel-limit -1", "--accel-limit"),
     (f"{RUN} --world mujoco --accel-limit nan", "--accel-limit"),
+    (f"{RUN} --rt-priority 0", "--rt-priority"),
+    (f"{RUN} --rt-priority 100", "--rt-priority"),
+    (f"{RUN} --rt-priority high", "--rt-priority"),
     (f"{RUN} --fleet-endpoint tcp/192.0.2.1:7447", "--fleet-endpoint"),  # (TEST-NET-1: not this machine's)
     # -- fleet agent
     ("agent {fleet} --robot 99", "--robot"),
@@ -502,6 +505,19 @@ def test_the_robots_entry_point_rejects_bad_input_like_fleet_agent(args, names, 
     err = capsys.readouterr().err
     assert exc.value.code == 2 and "Traceback" not in err, err
     assert f"error: argument {names}" in err.splitlines()[-1], err
+    assert not started, started
+
+
+@pytest.mark.parametrize("value", ["0", "100", "high", "-5"])
+def test_a_bad_rt_priority_in_the_environment_is_exit_2_naming_it(value, inputs, started, capsys, monkeypatch):
+    from agent.__main__ import main
+
+    monkeypatch.setenv("FLEET_RT_PRIORITY", value)
+    with pytest.raises(SystemExit) as exc:
+        main([str(inputs / "fleet.toml"), "--robot", "1"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "Traceback" not in err, err
+    assert f"FLEET_RT_PRIORITY={value!r}: must be an integer from 1 to 99" in err.splitlines()[-1], err
     assert not started, started
 
 
