@@ -127,6 +127,8 @@ def make_plan(fleet_path: str | Path, fleet: FleetFile | None = None, *, with_wo
         sec = ["--tls-dir", "certs"]
     common = ["--fleet-endpoint", fep, *sec]
     env = {"PYTHONUNBUFFERED": "1"}
+    if dep.rt_priority is not None:  # shared.proc.set_rt_priority, in each process (the routers ignore it)
+        env["FLEET_RT_PRIORITY"] = str(dep.rt_priority)
     procs = [ProcSpec("router-fleet", "router", fleet_router_host,
                       ["-m", "deploy.router", "--listen", fep, "--watch", f"fleet/{fleet.name}/alive/**",
                        *(sec + ["--acl-fleet", FLEET_FILE_TOKEN] if tls else [])], dict(env), identity="router")]

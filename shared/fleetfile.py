@@ -251,6 +251,12 @@ class Deploy(_Model):
                           "(robots[].ros2_zenoh_mode); default: client when ros2_endpoint names another host "
                           "(rmw_zenohd routes nothing between peers), peer when it is loopback")
 
+    rt_priority: int | None = Field(
+        None, ge=1, le=99,
+        description="run the deployed leader, bridge, world and agents under SCHED_RR at this priority "
+                    "(FLEET_RT_PRIORITY; system units get LimitRTPRIO to allow it): latency holds when other "
+                    "programs load a host's cores; default: normal priority")
+
     @field_validator("ros2_endpoint")
     @classmethod
     def _endpoint(cls, value: str | None) -> str | None:

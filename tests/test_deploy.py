@@ -33,7 +33,7 @@ from deploy.supervisor import host_down, host_status
 from deploy.systemd import render_unit
 from deploy.transports import NetnsTransport, SshTransport
 from deploy.certs import make_certs
-from shared.fleetfile import load_fleet, parse_fleet
+from shared.fleetfile import FleetFileError, load_fleet, parse_fleet
 from shared.security import tls_client
 from tests.netns import NetnsLab, netns_available
 from tests.system import require_or_skip
@@ -116,6 +116,31 @@ def test_systemd_unit_rendering():
     world = next(p for p in make_plan(MIXED_ROS2, with_world=True).procs if p.name == "world")
     assert "Restart=no" in render_unit(plan.fleet, world, python="/opt/venv/bin/python", workdir="/srv/f",
                                        fleet_file="fleet.toml", scope="system", user="ubuntu")
+
+
+def test_rt_priority_reaches_every_fleet_process_and_its_unit():
+    """[deploy] rt_priority: FLEET_RT_PRIORITY in the env of the leader, bridge, world and agents (each applies
+    it itself, shared.proc.set_rt_priority), LimitRTPRIO in their systemd units; nothing without it."""
+    from deploy.systemd import render_env
+
+    assert all("FLEET_RT_PRIORITY" not in p.env for p in make_plan(MIXED_ROS2, with_world=True).procs)
+    assert "LimitRTPRIO" not in render_unit(make_plan(MIXED_ROS2).fleet, make_plan(MIXED_ROS2).procs[-1],
+                                            python="python3", workdir="/srv/f", fleet_file="fleet.toml")
+    data = tomllib.loads(MIXED_ROS2.read_text())
+    data.setdefault("deploy", {})["rt_priority"] = 20
+    plan = make_plan(MIXED_ROS2, parse_fleet(data), with_world=True)
+    for p in plan.procs:
+        if p.role == "router":
+            continue
+        assert p.env["FLEET_RT_PRIORITY"] == "20", p.name
+        assert "\nFLEET_RT_PRIORITY=20\n" in render_env(plan.fleet, p, "fleet.toml"), p.name
+        unit = render_unit(plan.fleet, p, python="python3", workdir="/srv/f", fleet_file="fleet.toml",
+                           scope="system", user="ubuntu")
+        assert "\nLimitRTPRIO=20\n" in unit, p.name
+    for bad in (0, 100, "high"):
+        data["deploy"]["rt_priority"] = bad
+        with pytest.raises(FleetFileError, match="rt_priority"):
+            parse_fleet(data)
 
 
 def test_dry_run_prints_the_remote_commands_and_runs_nothing(tmp_path):
