@@ -42,6 +42,7 @@ pytestmark = pytest.mark.integration
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 POSITION_TOLERANCE_M = 0.05
+LINE_SWITCH_AFTER_S = 12.0  # fleet time before the switch to `line` (see the test)
 FRESH_S = 0.5  # the page's state at most this much older than /api/state's, for the position check
 ESTOP_LIMIT_S = 0.5
 
@@ -264,6 +265,11 @@ def test_the_console_in_a_real_browser(live, chromium):
             # 3. `line` accepted, with its version; the fleet reaches it
             page.select_option("#formation-select", "line")
             assert page.locator("#formation-spacing").is_disabled()  # a fleet-file shape has no spacing
+            # the switch once the observers settled from the start's (ŝ, ĉ) a little off (steady_initial): the
+            # reference simulator from this start reaches the line (all < 0.2 m) 22-27 s after a switch at 10-60 s,
+            # but 140 s after one at 5 s (fleet time); a quicker start-up had moved the click that early
+            wait_until(lambda: (live.state()["time"]["time_s"] or 0.0) >= LINE_SWITCH_AFTER_S, 60,
+                       f"the fleet's time past {LINE_SWITCH_AFTER_S:g} s", poll_s=0.2)
             t0 = time.monotonic()
             page.click("#formation-apply")
             page.wait_for_selector("#formation-status[data-accepted='true']", timeout=10000)
