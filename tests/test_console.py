@@ -552,9 +552,16 @@ def test_the_stream_keeps_its_rate_while_slow_and_flooding_clients_are_dropped(p
                     except (ConnectionError, RuntimeError):
                         break
                 await flood_task
-                flood_msg = await flood.receive(timeout=5)
-                assert flood_msg.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED,
-                                          aiohttp.WSMsgType.ERROR) or flood.closed, flood_msg
+                # what the server had sent before it dropped the flood (its state, deltas) may still be
+                # buffered ahead of the close: read past it, within 5 s and 100 messages
+                ended = (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.ERROR)
+                flood_msg, t_end = None, time.monotonic() + 5.0
+                for _ in range(100):
+                    flood_msg = await flood.receive(timeout=max(0.1, t_end - time.monotonic()))
+                    if flood_msg.type in ended or flood.closed or time.monotonic() > t_end:
+                        break
+                    assert flood_msg.type == aiohttp.WSMsgType.TEXT, flood_msg
+                assert flood_msg.type in ended or flood.closed, flood_msg
                 # a client that never reads: dropped once its buffers fill, the others unaffected
                 stuck = await asyncio.get_running_loop().run_in_executor(None, _raw_ws_that_never_reads, port)
                 try:
