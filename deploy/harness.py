@@ -28,6 +28,7 @@ import numpy as np
 from shared.fleetfile import FleetFile, load_fleet
 from shared.keys import Keys
 from shared.messages import Formation, decode
+from shared.proc import rt_priority_env
 
 from deploy.spawn import spawn, stop_children
 
@@ -177,9 +178,7 @@ class Harness:
                                        else [])]
 
     def _start(self, child: Child) -> None:
-        env = {"PYTHONUNBUFFERED": "1"}
-        if self.opts.rt_priority is not None:
-            env["FLEET_RT_PRIORITY"] = str(self.opts.rt_priority)
+        env = {"PYTHONUNBUFFERED": "1", **rt_priority_env(self.opts.rt_priority)}
         child.proc = spawn(child.argv, child.log_path, env=env, cwd=ROOT)
 
     # ----------------------------------------------------------------- run

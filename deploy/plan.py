@@ -21,6 +21,7 @@ from pathlib import Path
 
 from shared.fleetfile import FleetFile, load_fleet
 from shared.keys import ROLES, Keys
+from shared.proc import rt_priority_env
 from shared.security import secure_endpoint
 from shared.zenoh_bus import endpoint_host
 
@@ -126,9 +127,8 @@ def make_plan(fleet_path: str | Path, fleet: FleetFile | None = None, *, with_wo
         fep = secure_endpoint(fep)  # tcp/ -> tls/, udp/ -> quic/
         sec = ["--tls-dir", "certs"]
     common = ["--fleet-endpoint", fep, *sec]
-    env = {"PYTHONUNBUFFERED": "1"}
-    if dep.rt_priority is not None:  # shared.proc.set_rt_priority, in each process (the routers ignore it)
-        env["FLEET_RT_PRIORITY"] = str(dep.rt_priority)
+    # FLEET_RT_PRIORITY: shared.proc.set_rt_priority, in each process (the routers ignore it)
+    env = {"PYTHONUNBUFFERED": "1", **rt_priority_env(dep.rt_priority)}
     procs = [ProcSpec("router-fleet", "router", fleet_router_host,
                       ["-m", "deploy.router", "--listen", fep, "--watch", f"fleet/{fleet.name}/alive/**",
                        *(sec + ["--acl-fleet", FLEET_FILE_TOKEN] if tls else [])], dict(env), identity="router")]

@@ -188,7 +188,7 @@ class ProcessContext:
         return cls(zenoh_mode=zenoh_mode, tls=tls, log_level=env.get("FLEET_LOG") or None,
                    trace_dir=env.get("FLEET_TRACE") or None, profile_dir=env.get("FLEET_PROFILE") or None,
                    receive=env.get("FLEET_RECEIVE") or "thread",
-                   rt_priority=parse_rt_priority(env.get("FLEET_RT_PRIORITY")))
+                   rt_priority=parse_rt_priority(env.get(RT_PRIORITY_ENV)))
 
     def session(self, fleet, endpoint: str | None, which: str = "fleet", realtime: bool = True):
         """The shared.zenoh_bus.SessionConfig of one of the fleet's networks (TLS on the fleet network only)."""
@@ -227,6 +227,15 @@ class ProcessContext:
         return result, gc_pauses.summary()
 
 
+RT_PRIORITY_ENV = "FLEET_RT_PRIORITY"
+
+
+def rt_priority_env(prio: int | None) -> dict[str, str]:
+    """The environment that asks a fleet process for SCHED_RR at `prio` (none for None): what the
+    harness and a deployment plan give their processes."""
+    return {} if prio is None else {RT_PRIORITY_ENV: str(prio)}
+
+
 def parse_rt_priority(text: str | None) -> int | None:
     """FLEET_RT_PRIORITY's value: None when unset or empty, else an integer 1-99 (ValueError otherwise)."""
     if text is None or text.strip() == "":
@@ -245,11 +254,11 @@ def set_rt_priority(prio: int) -> bool:
     at `prio`, so that its wake-ups preempt ordinary (SCHED_OTHER) work on a busy computer: what keeps
     a control loop's latency when other programs load the cores (bench/bench_latency.py --rt-priority).
     The kernel's RT throttling (sched_rt_runtime_us) still leaves other tasks their share. Without the
-    permission (root, CAP_SYS_NICE, or an rtprio limit; systemd: CPUSchedulingPolicy=rr) it logs why
+    permission (root, CAP_SYS_NICE, or an rtprio limit: the deployed units' LimitRTPRIO) it logs why
     and the process runs at normal priority: False."""
     try:
         os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(prio))
-    except (PermissionError, OSError) as err:
+    except OSError as err:  # PermissionError among them
         logging.getLogger("fleet").warning("FLEET_RT_PRIORITY=%d not applied (%s): running at normal priority; "
                                            "it needs root, CAP_SYS_NICE or an rtprio limit", prio, err)
         return False

@@ -267,7 +267,7 @@ def test_the_console_in_a_real_browser(live, chromium):
             assert page.locator("#formation-spacing").is_disabled()  # a fleet-file shape has no spacing
             # the switch once the observers settled from the start's (ŝ, ĉ) a little off (steady_initial): the
             # reference simulator from this start reaches the line (all < 0.2 m) 22-27 s after a switch at 10-60 s,
-            # but 140 s after one at 5 s (fleet time); a quicker start-up had moved the click that early
+            # but 140 s after one at 5 s (fleet time); unwaited, the click came early enough to take 225-229 s
             wait_until(lambda: (live.state()["time"]["time_s"] or 0.0) >= LINE_SWITCH_AFTER_S, 60,
                        f"the fleet's time past {LINE_SWITCH_AFTER_S:g} s", poll_s=0.2)
             t0 = time.monotonic()

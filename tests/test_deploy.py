@@ -123,9 +123,10 @@ def test_rt_priority_reaches_every_fleet_process_and_its_unit():
     it itself, shared.proc.set_rt_priority), LimitRTPRIO in their systemd units; nothing without it."""
     from deploy.systemd import render_env
 
-    assert all("FLEET_RT_PRIORITY" not in p.env for p in make_plan(MIXED_ROS2, with_world=True).procs)
-    assert "LimitRTPRIO" not in render_unit(make_plan(MIXED_ROS2).fleet, make_plan(MIXED_ROS2).procs[-1],
-                                            python="python3", workdir="/srv/f", fleet_file="fleet.toml")
+    plain = make_plan(MIXED_ROS2, with_world=True)
+    assert all("FLEET_RT_PRIORITY" not in p.env for p in plain.procs)
+    assert all("LimitRTPRIO" not in render_unit(plain.fleet, p, python="python3", workdir="/srv/f",
+                                                fleet_file="fleet.toml") for p in plain.procs)
     data = tomllib.loads(MIXED_ROS2.read_text())
     data.setdefault("deploy", {})["rt_priority"] = 20
     plan = make_plan(MIXED_ROS2, parse_fleet(data), with_world=True)

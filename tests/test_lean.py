@@ -1,5 +1,5 @@
-"""shared.lean: an agent builds its pydantic models without importing importlib.metadata (issue 12,
-memory), and validation is what it was."""
+"""Start-up of a fleet process (issue 12): shared.lean (an agent builds its pydantic models without
+importing importlib.metadata, and validation is what it was) and FLEET_RT_PRIORITY (shared.proc)."""
 
 from __future__ import annotations
 
@@ -28,8 +28,7 @@ from shared.fleetfile import load_fleet
 from shared.messages import Sense, decode
 fleet = load_fleet("deploy/fleets/paper.toml")
 bad = decode(Sense, b'{{"robot": 0}}')
-print(json.dumps({{"metadata": "importlib.metadata" in sys.modules, "robots": len(fleet.robots),
-                  "bad": str(bad), "loader": type(sys.modules["pydantic.plugin._loader"].get_plugins()).__name__}}))
+print(json.dumps({{"metadata": "importlib.metadata" in sys.modules, "robots": len(fleet.robots), "bad": str(bad)}}))
 """
 
 
@@ -81,10 +80,7 @@ def test_rt_priority_values():
 def _can_set_rt() -> bool:
     import os
 
-    try:
-        return os.sched_param(1) is not None and os.geteuid() == 0
-    except AttributeError:
-        return False
+    return hasattr(os, "sched_setscheduler") and os.geteuid() == 0
 
 
 def test_a_process_started_with_an_rt_priority_runs_it_on_every_later_thread():
